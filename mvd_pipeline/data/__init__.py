@@ -1,0 +1,1 @@
+"""LeRobot datasets in and out: the writer that collect and finetune share, and (later) the sampler."""

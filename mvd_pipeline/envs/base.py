@@ -1,0 +1,62 @@
+"""The multi-view environment interface every task implements.
+
+One interface for 1, 2 or more cameras: a step returns a dict of upright HxWx3 uint8 images keyed by
+view name, the low-dimensional simulator state (for reference only, never fed to the agent), the
+reward and the termination flags.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """Static description of a task, known without building a simulator."""
+
+    name: str
+    views: tuple[str, ...]  # every camera the task offers, in canonical order
+    default_views: tuple[str, ...]  # the cameras used when the caller names none
+    action_dim: int
+    action_repeat: int  # default simulator steps per agent step
+    episode_steps: int  # default agent steps per episode (after action repeat)
+    sim_dt: float  # simulator seconds per physics step (control timestep)
+    description: str = ""
+
+    def fps(self, action_repeat: int | None = None) -> float:
+        """Agent steps per simulated second: the dataset's fps."""
+        return 1.0 / (self.sim_dt * (action_repeat or self.action_repeat))
+
+
+@dataclass
+class StepResult:
+    images: dict[str, np.ndarray]  # view -> (H, W, 3) uint8, upright
+    state: np.ndarray  # float32 low-dimensional state, reference only
+    reward: float = 0.0
+    terminated: bool = False  # the task ended (success/failure); bootstrap value is 0
+    truncated: bool = False  # time limit reached
+    info: dict = field(default_factory=dict)
+
+    @property
+    def done(self) -> bool:
+        return self.terminated or self.truncated
+
+
+class MultiViewEnv(Protocol):
+    spec: TaskSpec
+    views: tuple[str, ...]  # the cameras this instance renders
+    size: int
+    action_repeat: int
+    episode_steps: int
+    action_low: np.ndarray  # (action_dim,) float32
+    action_high: np.ndarray
+    state_dim: int
+
+    def reset(self, seed: int | None = None) -> StepResult: ...
+
+    def step(self, action: np.ndarray) -> StepResult: ...
+
+    def close(self) -> None: ...
