@@ -1,0 +1,102 @@
+"""Typed configuration of the world model, the behaviour learner and the agent.
+
+Flat dataclasses of plain types, so that a recipe loader can fill them from files and CLI overrides
+with `dataclasses.replace`. Defaults follow DreamerV2's DMC settings (Hafner et al. 2021, configs.yaml
+`dmc_vision`): deter 200, hidden 200, 32 x 32 categorical latents, KL balancing 0.8 with 1 free nat,
+model lr 3e-4, actor/critic lr 8e-5, Adam eps 1e-5, gradient clip 100, horizon 15, gamma 0.99,
+lambda 0.95, actor entropy 1e-4, dynamics backpropagation for continuous actions. Gaussian settings
+follow Dreamer (v1): 30 stochastic units, min std 0.1, 3 free nats.
+
+A *method* (see `methods.py`) only chooses `latent`, `objective` and `view_fusion`; every other field
+is shared, so two methods at the same size differ only in those three choices.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass
+class WorldModelConfig:
+    # --- what the method is (set by the method table, not by hand) ---
+    latent: str = "categorical"  # "gaussian" | "categorical"
+    objective: str = "reconstruction"  # "reconstruction" | "contrastive" | "multiview_contrastive"
+    view_fusion: str = "stack"  # "stack" (views on colour channels) | "poe" (product of experts)
+
+    # --- sizes ---
+    deter: int = 200  # GRU state h_t
+    hidden: int = 200  # width of the RSSM's input/prior/posterior layers
+    stoch: int = 32  # Gaussian: latent dimensions; categorical: number of variables
+    classes: int = 32  # categorical only: classes per variable
+    cnn_depth: int = 48  # channels of the first conv; doubled each stage (DreamerV2: 48)
+    mlp_units: int = 400  # reward / continuation heads (DreamerV2: 4 x 400)
+    mlp_layers: int = 4
+    act: str = "elu"  # DreamerV2 uses ELU; "silu" is the DreamerV3 choice
+    norm: bool = True  # LayerNorm in hidden layers and the GRU (DreamerV2 GRU has it; ours also in MLPs)
+    cnn_norm: bool = False  # channel LayerNorm in the conv stacks (DreamerV2: none; it costs two permutes)
+
+    # --- latent distributions ---
+    min_std: float = 0.1  # Gaussian: softplus(std) + min_std, keeps precisions <= 1/min_std^2
+    unimix: float = 0.01  # categorical: probs = (1 - unimix) * softmax + unimix / classes
+
+    # --- KL ---
+    kl_scale: float = 1.0
+    free_nats: float = -1.0  # < 0: 3.0 for Gaussian (Dreamer), 1.0 for categorical (DreamerV2 DMC)
+    kl_balance: float = 0.8  # categorical only: weight of the prior-side term (DreamerV2)
+
+    # --- reconstruction / heads ---
+    image_loss_scale: float = 1.0
+    reward_loss_scale: float = 1.0
+    continue_head: bool = False  # predict 1 - is_terminal (DMC never terminates: off, as DreamerV2)
+    continue_loss_scale: float = 1.0
+
+    # --- contrastive (Dreaming / Multi-View Dreaming) ---
+    contrastive_dim: int = 256  # width of the state and embedding projections scored by a dot product
+    contrastive_scale: float = 1.0
+    crop_pad: int = 4  # random-shift crop: pad by this many pixels (replicate), crop back
+    overshooting: int = 3  # K of eq. 5: NCE terms for k = 0..K (K = 0: one-step only); our choice
+    overshooting_scale: float = 1.0  # weight of each k >= 1 term relative to k = 0
+    probe_decoder: bool = True  # decoder-free methods: train a detached decoder for pictures
+
+    # --- optimiser ---
+    lr: float = 3e-4
+    eps: float = 1e-5
+    weight_decay: float = 1e-6
+    grad_clip: float = 100.0
+
+
+@dataclass
+class BehaviorConfig:
+    horizon: int = 15
+    discount: float = 0.99
+    return_lambda: float = 0.95
+    mlp_units: int = 400  # actor and critic: DreamerV2 4 x 400
+    mlp_layers: int = 4
+    act: str = "elu"
+    norm: bool = True
+    actor_min_std: float = 0.1
+    actor_init_std: float = 1.0
+    actor_entropy: float = 1e-4
+    reinforce_mix: float = 0.0  # 0: pure dynamics backprop (DreamerV2 DMC); 1: pure REINFORCE
+    target_update_every: int = 100  # hard copy of the critic every 100 updates (DreamerV2)
+    target_update_fraction: float = 1.0  # 1: copy; < 1: EMA step of this size at each update
+    actor_lr: float = 8e-5
+    critic_lr: float = 8e-5
+    eps: float = 1e-5
+    weight_decay: float = 1e-6
+    grad_clip: float = 100.0
+
+
+@dataclass
+class AgentConfig:
+    world_model: WorldModelConfig = field(default_factory=WorldModelConfig)
+    behavior: BehaviorConfig = field(default_factory=BehaviorConfig)
+    bf16: bool = False  # torch.autocast(device_type, bfloat16) around the forward passes
+    compile: bool = False  # torch.compile the encoder, decoder and the RSSM step functions
+    device: str = "cpu"
+
+
+def resolved_free_nats(config: WorldModelConfig) -> float:
+    if config.free_nats >= 0:
+        return config.free_nats
+    return 3.0 if config.latent == "gaussian" else 1.0

@@ -1,0 +1,52 @@
+"""Product-of-Experts fusion of per-view posteriors (paper eq. 4 and the V2 rule).
+
+Views are an axis of the tensors (never a Python list); `mask` (..., V) of booleans drops missing
+cameras, so a camera absent at run time is simply left out of the product. At least one view must be
+present wherever a fusion is asked for.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from mvd_pipeline.errors import UserError
+
+
+def _check_mask(mask: torch.Tensor) -> None:
+    # One host sync; only paid when a mask is given (run-time missing cameras), never in the
+    # maskless training path.
+    if not bool(mask.any(dim=-1).all()):
+        raise UserError("view_mask has a sample with no view present; at least one camera is needed")
+
+
+def fuse_gaussian_experts(
+    mean: torch.Tensor, std: torch.Tensor, mask: torch.Tensor | None = None, check: bool = True
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Precision-weighted product of V Gaussian experts, on (..., V, D) tensors.
+
+    mean_V = sum_v mean_v / std_v^2 / sum_v 1 / std_v^2 and var_V = 1 / sum_v 1 / std_v^2.
+    Computed in log-precision: the weights are a softmax over views of -2 log std, and the fused
+    log-precision is their logsumexp, so neither tiny nor huge stds overflow.
+    """
+    log_precision = -2.0 * torch.log(std)
+    if mask is not None:
+        if check:
+            _check_mask(mask)
+        log_precision = log_precision.masked_fill(~mask[..., None], float("-inf"))
+    total = torch.logsumexp(log_precision, dim=-2)  # (..., D)
+    weights = torch.exp(log_precision - total.unsqueeze(-2))  # softmax over views, 0 where masked
+    fused_mean = (weights * mean).sum(dim=-2)
+    fused_std = torch.exp(-0.5 * total)
+    return fused_mean, fused_std
+
+
+def fuse_categorical_experts(
+    probs: torch.Tensor, mask: torch.Tensor | None = None, check: bool = True
+) -> torch.Tensor:
+    """Average of class probabilities over V experts, on (..., V, N, C) tensors (the paper's V2 rule)."""
+    if mask is None:
+        return probs.mean(dim=-3)
+    if check:
+        _check_mask(mask)
+    weights = mask.to(probs.dtype)[..., None, None]
+    return (probs * weights).sum(dim=-3) / weights.sum(dim=-3).clamp(min=1.0)

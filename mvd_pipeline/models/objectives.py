@@ -1,0 +1,129 @@
+"""Representation objectives: reconstruction, (multi-view) InfoNCE with overshooting.
+
+InfoNCE (Dreaming, Okada & Taniguchi 2021; paper eq. 6): the score of a model state s and an image
+embedding e is <P_s(s), P_e(e)> / sqrt(dim), two learned linear projections. The image side is the
+embedding of an independently random-shifted crop.
+
+Multi-view positive set (the paper's Fig. 2): for the state at (b, t) the positives are the crop
+embeddings of *every* view at (b, t); the negatives are the embeddings of all other (b', t') from the
+same and the other views. The paper does not say how several positives enter the loss; we score each
+positive against the shared set of negatives (other same-time views are neither positive nor
+negative for it) and average over the positives:
+
+    l(b,t) = mean_v [ -s_v + log(exp(s_v) + sum_{(b',t') != (b,t), v'} exp(s_{b't'v'})) ].
+
+With one view (or channel-stacked views, one embedding per step) this is exactly Dreaming's InfoNCE.
+
+Overshooting (eq. 5): for k >= 1 the state at t is predicted from the posterior state at t-k by an
+auxiliary *linear* dynamics model in the projected score space, s_t = A s_{t-1} + B a_{t-1}, which is
+independent of the RSSM (Dreaming's "independent linear dynamics"); A starts at identity. Only the NCE
+term is overshot: the KL stays the RSSM's one-step KL (our choice; the paper writes KL inside the sum,
+but a k-step KL would be PlaNet's latent overshooting, which DreamerV2 dropped). Predictions whose
+window crosses an episode start are left out.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+
+def multiview_info_nce(
+    anchors: torch.Tensor,
+    targets: torch.Tensor,
+    target_mask: torch.Tensor | None = None,
+    anchor_valid: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Multi-positive InfoNCE over projected scores.
+
+    anchors (K, N, P): K predictions (overshooting distances) of the state of each of N = B*T steps;
+    targets (N, V, P): embeddings of every view at each step; target_mask (N, V) drops missing views;
+    anchor_valid (K, N) drops anchors. Positives of anchor (k, i) are targets[i, :].
+    Returns (loss per k (K,), top-1 accuracy per k (K,)): accuracy counts an anchor correct when the
+    best-scoring candidate among all N*V is one of its positives.
+    """
+    k, n, p = anchors.shape
+    v = targets.shape[1]
+    scores = (anchors.reshape(k * n, p) @ targets.reshape(n * v, p).T).float() / math.sqrt(p)
+    scores = scores.reshape(k, n, n, v)
+    eye = torch.eye(n, dtype=torch.bool, device=scores.device)[None, :, :, None]
+    negatives = scores.masked_fill(eye, float("-inf"))
+    if target_mask is not None:
+        negatives = negatives.masked_fill(~target_mask[None, None], float("-inf"))
+    negative_lse = torch.logsumexp(negatives.flatten(2), dim=-1)  # (K, N)
+    positive = scores.diagonal(dim1=1, dim2=2).transpose(1, 2)  # (K, N, V)
+    per_positive = torch.logaddexp(positive, negative_lse[..., None]) - positive
+    if target_mask is None:
+        per_anchor = per_positive.mean(-1)
+        best_positive = positive.max(-1).values
+    else:
+        weights = target_mask.to(per_positive.dtype)[None]
+        per_anchor = (per_positive * weights).sum(-1) / weights.sum(-1).clamp(min=1.0)
+        best_positive = positive.masked_fill(~target_mask[None], float("-inf")).max(-1).values
+    best_negative = negatives.flatten(2).max(-1).values
+    correct = (best_positive > best_negative).float()
+    if anchor_valid is None:
+        return per_anchor.mean(-1), correct.mean(-1)
+    w = anchor_valid.to(per_anchor.dtype)
+    denom = w.sum(-1).clamp(min=1.0)
+    return (per_anchor * w).sum(-1) / denom, (correct * w).sum(-1) / denom
+
+
+class ContrastiveHead(nn.Module):
+    """State and embedding projections plus the auxiliary linear dynamics for overshooting."""
+
+    def __init__(self, feat_dim: int, embed_dim: int, action_dim: int, dim: int, overshooting: int):
+        super().__init__()
+        self.state_proj = nn.Linear(feat_dim, dim)
+        self.embed_proj = nn.Linear(embed_dim, dim)
+        self.overshooting = overshooting
+        self.dyn_state = nn.Linear(dim, dim, bias=False)
+        self.dyn_action = nn.Linear(action_dim, dim)
+        with torch.no_grad():
+            self.dyn_state.weight.copy_(torch.eye(dim))
+            self.dyn_action.weight.zero_()
+            self.dyn_action.bias.zero_()
+
+    def overshoot(self, states: torch.Tensor, action: torch.Tensor, is_first: torch.Tensor):
+        """states (B, T, P) projected posterior states; action (B, T, A) = a_{t-1}.
+        Returns anchors (K+1, B, T, P) where anchors[k, :, t] predicts step t from step t-k, and
+        their validity (K+1, B, T)."""
+        anchors, valid = [states], [torch.ones_like(is_first)]
+        firsts = is_first.long().cumsum(1)  # episode starts seen up to and including t
+        pred = states
+        for k in range(1, self.overshooting + 1):
+            shifted = torch.cat([torch.zeros_like(pred[:, :1]), pred[:, :-1]], 1)  # value at t-1
+            pred = self.dyn_state(shifted) + self.dyn_action(action)
+            anchors.append(pred)
+            # valid when t >= k and no episode starts in (t-k, t]
+            crossed = firsts[:, k:] - firsts[:, :-k]
+            ok = torch.cat([torch.zeros_like(is_first[:, :k]), crossed == 0], 1)
+            valid.append(ok)
+        return torch.stack(anchors), torch.stack(valid)
+
+    def loss(self, feat, crop_embed, action, is_first, target_mask=None):
+        """feat (B, T, F); crop_embed (B, T, V, E); target_mask (B, T, V) or None.
+        Returns (loss per k (K+1,), accuracy per k (K+1,))."""
+        b, t, v = crop_embed.shape[:3]
+        states = self.state_proj(feat)
+        targets = self.embed_proj(crop_embed).reshape(b * t, v, -1)
+        anchors, valid = self.overshoot(states, action, is_first)
+        kk = anchors.shape[0]
+        return multiview_info_nce(
+            anchors.reshape(kk, b * t, -1),
+            targets,
+            None if target_mask is None else target_mask.reshape(b * t, v),
+            None if kk == 1 else valid.reshape(kk, b * t),
+        )
+
+
+def image_log_loss(pred: torch.Tensor, target: torch.Tensor, views: int, mask: torch.Tensor | None = None):
+    """Negative log-likelihood of a unit-variance Gaussian over pixels (constant dropped):
+    0.5 * squared error summed over each view's pixels, summed over present views, mean over steps.
+    pred/target (N, 3V, H, W); mask (N, V) drops missing cameras (there is nothing to reconstruct)."""
+    err = 0.5 * (pred.float() - target).square().reshape(pred.shape[0], views, -1).sum(-1)
+    if mask is not None:
+        err = err * mask.to(err.dtype)
+    return err.sum(-1).mean()

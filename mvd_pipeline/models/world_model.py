@@ -1,0 +1,168 @@
+"""The world model: shared encoder -> per-view posteriors -> fusion -> RSSM -> objectives.
+
+One class serves all six methods; the method's row (config.latent / objective / view_fusion) picks
+the latent kind, the representation loss and how views enter:
+  * "stack": views are concatenated on the colour channels (3V input channels, one posterior);
+    a missing camera is a black image.
+  * "poe": every view goes through the same encoder (views folded into the batch dimension), gives
+    its own posterior expert, and the experts are fused; a missing camera is masked out of the fusion.
+The decoder always outputs 3V channels from the (fused) latent (one image per view). For PoE methods
+this is the cheapest way to draw every view from the global state (one decoder pass, no view
+embedding); it is what Fig. 8 of the paper shows. Decoder-free methods train it on detached latents.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from mvd_pipeline.errors import UserError
+from mvd_pipeline.models.config import WorldModelConfig, resolved_free_nats
+from mvd_pipeline.models.encoder import MLP, ConvDecoder, ConvEncoder, images_to_float, random_shift
+from mvd_pipeline.models.objectives import ContrastiveHead, image_log_loss
+from mvd_pipeline.models.rssm import RSSM
+
+OBJECTIVES = ("reconstruction", "contrastive", "multiview_contrastive")
+FUSIONS = ("stack", "poe")
+
+
+class WorldModel(nn.Module):
+    def __init__(self, config: WorldModelConfig, num_views: int, action_dim: int, image_size: int = 64):
+        super().__init__()
+        c = self.config = config
+        if c.objective not in OBJECTIVES:
+            raise ValueError(f"unknown objective {c.objective!r}; known: {', '.join(OBJECTIVES)}")
+        if c.view_fusion not in FUSIONS:
+            raise ValueError(f"unknown view_fusion {c.view_fusion!r}; known: {', '.join(FUSIONS)}")
+        self.num_views, self.action_dim, self.image_size = num_views, action_dim, image_size
+        self.stacked = c.view_fusion == "stack"
+        self.experts = 1 if self.stacked else num_views
+        self.contrastive = c.objective != "reconstruction"
+        in_ch = 3 * num_views if self.stacked else 3
+        self.encoder = ConvEncoder(in_ch, c.cnn_depth, image_size, c.act, c.cnn_norm)
+        self.rssm = RSSM(c, self.encoder.out_dim, action_dim)
+        feat = self.rssm.feat_dim
+        self.feat_dim = feat
+        self.decoder = ConvDecoder(feat, 3 * num_views, c.cnn_depth, image_size, c.act, c.cnn_norm)
+        self.reward_head = MLP(feat, c.mlp_units, c.mlp_layers, 1, c.act, c.norm)
+        self.continue_head = MLP(feat, c.mlp_units, c.mlp_layers, 1, c.act, c.norm) if c.continue_head else None
+        self.contrastive_head = (
+            ContrastiveHead(feat, self.encoder.out_dim, action_dim, c.contrastive_dim, c.overshooting)
+            if self.contrastive
+            else None
+        )
+        self.free_nats = resolved_free_nats(c)
+
+    def enable_compile(self) -> None:
+        self.encoder.compile(dynamic=False)
+        self.decoder.compile(dynamic=False)
+        self.rssm.enable_compile()
+
+    # ----- pieces used by training and by the acting API -----
+
+    def encoder_input(self, images: torch.Tensor, view_mask: torch.Tensor | None) -> torch.Tensor:
+        """uint8 (..., V, 3, H, W) -> float encoder input: (N, 3V, H, W) stacked or (N*V, 3, H, W)."""
+        x = images_to_float(images)
+        h, w = x.shape[-2:]
+        if self.stacked:
+            if view_mask is not None:  # a missing camera is a black image for the stacked baselines
+                x = torch.where(view_mask[..., None, None, None], x, torch.full_like(x, -0.5))
+            return x.reshape(-1, 3 * self.num_views, h, w)
+        return x.reshape(-1, 3, h, w)
+
+    def expert_mask(self, view_mask: torch.Tensor | None) -> torch.Tensor | None:
+        return None if (self.stacked or view_mask is None) else view_mask
+
+    def feat(self, h: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        return torch.cat([h, z], -1)
+
+    def decode(self, feat: torch.Tensor) -> torch.Tensor:
+        """feat (..., F) -> images (..., V, 3, H, W) float in [0, 1]."""
+        lead = feat.shape[:-1]
+        out = self.decoder(feat.reshape(-1, feat.shape[-1])).float()
+        out = out.reshape(*lead, self.num_views, 3, self.image_size, self.image_size)
+        return (out + 0.5).clamp(0.0, 1.0)
+
+    def reward(self, feat: torch.Tensor) -> torch.Tensor:
+        return self.reward_head(feat).squeeze(-1).float()
+
+    # ----- training loss -----
+
+    def loss(self, batch: dict, probe_decoder: bool | None = None):
+        """World-model loss on a batch (see README of models). Returns (loss, metrics, h, z) with
+        metrics a dict of 0-d tensors (no host syncs) and h, z the posterior states (B, T, ...)."""
+        c = self.config
+        device = next(self.parameters()).device
+        images = batch["images"].to(device, non_blocking=True)
+        b, t, v = images.shape[:3]
+        if v != self.num_views:
+            raise UserError(f"batch has {v} views but the model was built for {self.num_views}")
+        action = batch["action"].to(device, non_blocking=True).float()
+        reward = batch["reward"].to(device, non_blocking=True).float()
+        is_first = batch["is_first"].to(device, non_blocking=True).bool()
+        view_mask = batch.get("view_mask")
+        if view_mask is not None:
+            view_mask = view_mask.to(device, non_blocking=True).bool()
+            if not self.stacked and not bool(view_mask.any(-1).all()):  # one sync, only with a mask
+                raise UserError("view_mask has a step with no camera present; at least one view is needed")
+        x = self.encoder_input(images, view_mask)
+        n = x.shape[0]  # b * t (stacked) or b * t * v (PoE)
+        if self.contrastive:
+            crops = random_shift(x, c.crop_pad)
+            embed_all = self.encoder(torch.cat([x, crops]))  # one batched pass for both
+            embed, crop_embed = embed_all[:n], embed_all[n:]
+        else:
+            embed = self.encoder(x)
+        embed = embed.reshape(b, t, self.experts, -1)
+        mask = self.expert_mask(view_mask)
+        h, z, post, prior = self.rssm.observe(embed, action, is_first, mask)
+        feat = self.feat(h, z)
+        latent = self.rssm.latent
+        kl_loss, kl = latent.kl_loss(post, prior, self.free_nats, c.kl_balance)
+        reward_loss = 0.5 * (self.reward(feat) - reward).square().mean()
+        metrics = {
+            "kl": kl,
+            "kl_loss": kl_loss,
+            "reward_loss": reward_loss,
+            "post_entropy": latent.entropy(post).mean(),
+            "prior_entropy": latent.entropy(prior).mean(),
+        }
+        loss = c.kl_scale * kl_loss + c.reward_loss_scale * reward_loss
+        if self.continue_head is not None:
+            target = 1.0 - batch["is_terminal"].to(device).float() if "is_terminal" in batch else torch.ones_like(reward)
+            logits = self.continue_head(feat).squeeze(-1).float()
+            cont_loss = nn.functional.binary_cross_entropy_with_logits(logits, target)
+            metrics["continue_loss"] = cont_loss
+            loss = loss + c.continue_loss_scale * cont_loss
+        # Reconstruction: the objective itself, or a probe on detached latents (no gradient to the model).
+        # Missing views are left out of the image loss, so their (black) content does not matter.
+        steps = b * t
+        target = x.reshape(steps, 3 * v, *x.shape[-2:])
+        pixel_mask = _flat(view_mask, steps)
+        if not self.contrastive:
+            image_loss = image_log_loss(self.decoder(feat.reshape(steps, -1)), target, v, pixel_mask)
+            metrics["image_loss"] = image_loss
+            metrics["decoder_loss"] = image_loss
+            loss = loss + c.image_loss_scale * image_loss
+        else:
+            crop_embed = crop_embed.reshape(b, t, self.experts, -1)
+            nce, accuracy = self.contrastive_head.loss(feat, crop_embed, action, is_first, mask)
+            metrics["nce"] = nce[0]
+            metrics["nce_accuracy"] = accuracy[0]
+            nce_loss = nce[0]
+            if nce.shape[0] > 1:
+                metrics["nce_overshoot"] = nce[1:].sum()
+                metrics["nce_accuracy_overshoot"] = accuracy[-1]  # at the farthest distance K
+                nce_loss = nce_loss + c.overshooting_scale * nce[1:].sum()
+            metrics["nce_loss"] = nce_loss
+            loss = loss + c.contrastive_scale * nce_loss
+            if c.probe_decoder if probe_decoder is None else probe_decoder:
+                decoder_loss = image_log_loss(self.decoder(feat.detach().reshape(steps, -1)), target, v, pixel_mask)
+                metrics["decoder_loss"] = decoder_loss
+                loss = loss + decoder_loss
+        metrics["model_loss"] = loss
+        return loss, metrics, h, z
+
+
+def _flat(view_mask: torch.Tensor | None, n: int) -> torch.Tensor | None:
+    return None if view_mask is None else view_mask.reshape(n, -1)
