@@ -1,0 +1,186 @@
+"""Task registry: the paper's Fig. 4 tasks behind one multi-view environment interface.
+
+`TASKS` and `get_task_spec` are static and import no simulator. `make_env` imports dm_control or
+robosuite lazily, so a process that only runs robosuite never loads dm_control and vice versa.
+
+Keep dm_control tasks and robosuite tasks in separate processes: their EGL rendering corrupts each
+other's frames when both live in one process (see `rendering.py`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from mvd_pipeline.envs.base import MultiViewEnv, StepResult, TaskSpec
+from mvd_pipeline.errors import UserError
+
+__all__ = [
+    "TASKS",
+    "TASK_SIMULATOR",
+    "MultiViewEnv",
+    "StepResult",
+    "TaskSpec",
+    "get_task_spec",
+    "make_env",
+    "resolve_views",
+    "task_names",
+]
+
+MIN_SIZE = 16
+MAX_SIZE = 512
+
+_DMC_DT = 0.02  # reacher.xml and pendulum.xml: <option timestep="0.02">, one physics step per control
+_LIFT_DT = 0.05  # robosuite control_freq=20 Hz (25 physics substeps of 2 ms inside each)
+
+TASKS: dict[str, TaskSpec] = {
+    spec.name: spec
+    for spec in (
+        TaskSpec(
+            name="reacher_blind",
+            views=("blind_right", "blind_left", "full"),
+            default_views=("blind_right", "blind_left"),
+            action_dim=2,
+            action_repeat=2,
+            episode_steps=500,
+            sim_dt=_DMC_DT,
+            description="DMC reacher-easy; one top-down render per step, view 1 with its right half "
+            "black, view 2 with its left half black",
+        ),
+        TaskSpec(
+            name="reacher_single",
+            views=("full", "blind_right", "blind_left"),
+            default_views=("full",),
+            action_dim=2,
+            action_repeat=2,
+            episode_steps=500,
+            sim_dt=_DMC_DT,
+            description="DMC reacher-easy, the full top-down view (single-view baseline)",
+        ),
+        TaskSpec(
+            name="pendulum_dual",
+            views=("above", "beside", "front", "edge"),
+            default_views=("above", "beside"),
+            action_dim=1,
+            action_repeat=2,
+            episode_steps=500,
+            sim_dt=_DMC_DT,
+            description="DMC pendulum-swingup seen from directly above the pivot and from directly "
+            "beside it, facing the swing plane",
+        ),
+        TaskSpec(
+            name="pendulum_single",
+            views=("front", "above", "beside", "edge"),
+            default_views=("front",),
+            action_dim=1,
+            action_repeat=2,
+            episode_steps=500,
+            sim_dt=_DMC_DT,
+            description="DMC pendulum-swingup, DMC's own default camera (single-view baseline)",
+        ),
+        TaskSpec(
+            name="lift",
+            views=("front", "side"),
+            default_views=("front", "side"),
+            action_dim=7,
+            action_repeat=1,
+            episode_steps=500,
+            sim_dt=_LIFT_DT,
+            description="robosuite Lift, Panda, OSC pose + gripper, shaped reward; close front and "
+            "side cameras on the table",
+        ),
+        TaskSpec(
+            name="lift_single",
+            views=("front", "side"),
+            default_views=("front",),
+            action_dim=7,
+            action_repeat=1,
+            episode_steps=500,
+            sim_dt=_LIFT_DT,
+            description="robosuite Lift, front camera only (single-view baseline)",
+        ),
+    )
+}
+
+# Which simulator each task runs on; tasks of different simulators must not share a process.
+TASK_SIMULATOR: dict[str, str] = {
+    "reacher_blind": "dm_control",
+    "reacher_single": "dm_control",
+    "pendulum_dual": "dm_control",
+    "pendulum_single": "dm_control",
+    "lift": "robosuite",
+    "lift_single": "robosuite",
+}
+
+
+def task_names() -> list[str]:
+    return list(TASKS)
+
+
+def get_task_spec(name: str) -> TaskSpec:
+    try:
+        return TASKS[name]
+    except (KeyError, TypeError):
+        raise UserError(f"unknown task {name!r}; known tasks: {', '.join(TASKS)}") from None
+
+
+def resolve_views(spec: TaskSpec, views: Sequence[str] | str | None) -> tuple[str, ...]:
+    """The views to render: the task's defaults for None; a list or a comma-separated string."""
+    if views is None:
+        return spec.default_views
+    if isinstance(views, str):
+        views = [v.strip() for v in views.split(",") if v.strip()]
+    views = tuple(views)
+    if not views:
+        raise UserError(
+            f"no views given for task {spec.name!r}; name at least one of: {', '.join(spec.views)}"
+        )
+    unknown = [v for v in views if v not in spec.views]
+    if unknown:
+        raise UserError(
+            f"task {spec.name!r} has no view {unknown[0]!r}; its views are: {', '.join(spec.views)}"
+        )
+    if len(set(views)) != len(views):
+        raise UserError(f"view names repeat in {list(views)}; name each view of {spec.name!r} once")
+    return views
+
+
+def _check_int(name: str, value, low: int, high: int | None = None) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | float) or int(value) != value:
+        raise UserError(f"{name} must be an integer, not {value!r}")
+    value = int(value)
+    if value < low or (high is not None and value > high):
+        bound = f"between {low} and {high}" if high is not None else f"at least {low}"
+        raise UserError(f"{name} must be {bound}, not {value}")
+    return value
+
+
+def make_env(
+    task: str,
+    *,
+    size: int = 64,
+    action_repeat: int | None = None,
+    seed: int = 0,
+    views: Sequence[str] | str | None = None,
+    episode_steps: int | None = None,
+) -> MultiViewEnv:
+    """Build the environment of `task`.
+
+    size: image height = width in pixels. action_repeat: simulator steps per agent step (default the
+    task's). seed: seeds the first reset (and every `reset(seed=...)` reseeds). views: cameras to
+    render (default the task's `default_views`). episode_steps: agent steps per episode; the step that
+    reaches it returns truncated=True (default the task's own length).
+    """
+    spec = get_task_spec(task)
+    size = _check_int("size", size, MIN_SIZE, MAX_SIZE)
+    action_repeat = spec.action_repeat if action_repeat is None else _check_int("action_repeat", action_repeat, 1)
+    episode_steps = spec.episode_steps if episode_steps is None else _check_int("episode_steps", episode_steps, 1)
+    seed = _check_int("seed", seed, 0, 2**32 - 1)
+    views = resolve_views(spec, views)
+    kwargs = dict(size=size, action_repeat=action_repeat, seed=seed, views=views, episode_steps=episode_steps)
+    if TASK_SIMULATOR[task] == "dm_control":
+        from mvd_pipeline.envs.dmc import make_dmc_env
+
+        return make_dmc_env(spec, **kwargs)
+    from mvd_pipeline.envs.robosuite_lift import make_lift_env
+
+    return make_lift_env(spec, **kwargs)
