@@ -14,7 +14,11 @@ control at 20 Hz (25 physics steps of 2 ms each), `hard_reset=False` (a hard res
 and corrupts EGL frames; it would also invalidate the renderer), no robosuite rendering at all
 (`has_offscreen_renderer=False`, `use_camera_obs=False`): frames come from `rendering.CameraRenderer`.
 robosuite draws its random initial state from numpy's *global* RNG; the env keeps its own RNG state
-and swaps it in only around `reset`, so seeds are reproducible and other code's RNG is untouched.
+and swaps it in only around construction and `reset`, so seeds are reproducible and other code's RNG
+is untouched. robosuite also draws the cube's size (half-side 2.0-2.2 cm) once, when the model is
+built: it follows the constructor's `seed` and stays fixed for the env's life (`hard_reset=False`).
+So frames are a function of (constructor seed, reset seed); the first `reset()` uses the
+constructor's seed.
 State = `robot0_proprio-state` (43) + `object-state` (10) = 53 floats.
 """
 
@@ -97,6 +101,9 @@ class LiftMultiViewEnv:
                 hard_reset=False,
             )
         )
+        # construction already drew from the RNG (robosuite resets once inside); start over so the
+        # first reset() equals reset(seed=seed)
+        self._rng_state = np.random.RandomState(seed).get_state()
         self._model = self._env.sim.model._model
         self._data = self._env.sim.data._data
         self._cameras = {v: _CAMERAS[v][0] for v in self.views}
