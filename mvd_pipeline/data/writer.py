@@ -60,12 +60,12 @@ class DatasetSpec:
     use_videos: bool = True
 
 
-def _sidecar(path: Path, kind: str) -> Path:
+def sidecar(path: Path, kind: str) -> Path:
     return path.parent / f".{path.name}.mvd-{kind}"
 
 
 def spool_dir(path: Path) -> Path:
-    return _sidecar(path, "spool")
+    return sidecar(path, "spool")
 
 
 def is_lerobot_dataset(path: Path) -> bool:
@@ -157,7 +157,7 @@ class DatasetWriter:
             raise UserError(f"dataset folder {parent} is not writable; choose a writable --root")
 
     def _lock(self) -> None:
-        lock_path = _sidecar(self.path, "lock")
+        lock_path = sidecar(self.path, "lock")
         self._lock_file = open(lock_path, "a+")
         try:
             fcntl.flock(self._lock_file, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -179,10 +179,14 @@ class DatasetWriter:
 
     def recover(self) -> None:
         """Undo a half-written session and drop a half-built new dataset (we hold the lock)."""
-        _rmtree(_sidecar(self.path, "new"))
+        old = sidecar(self.path, "old")  # a merge swaps datasets: path -> old, new -> path
+        if old.exists() and not self.path.exists():
+            os.replace(old, self.path)
+        _rmtree(old)
+        _rmtree(sidecar(self.path, "new"))
         for stale in self.path.parent.glob(f"{self.path.name}*.deleting-*"):
             shutil.rmtree(stale, ignore_errors=True)
-        txn = _sidecar(self.path, "txn")
+        txn = sidecar(self.path, "txn")
         if (txn / "files.json").is_file():
             committed = set(json.loads((txn / "files.json").read_text()))
             for rel in _files_under(self.path):
@@ -212,7 +216,7 @@ class DatasetWriter:
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
         if is_lerobot_dataset(self.path):
-            txn = _sidecar(self.path, "txn")
+            txn = sidecar(self.path, "txn")
             staging = txn.with_name(txn.name + ".tmp")
             _rmtree(staging)
             staging.mkdir()
@@ -225,16 +229,19 @@ class DatasetWriter:
         else:
             self._dataset = LeRobotDataset.create(
                 self.spec.repo_id, fps=self.spec.fps, features=self.spec.features,
-                root=_sidecar(self.path, "new"), robot_type=self.spec.robot_type,
+                root=sidecar(self.path, "new"), robot_type=self.spec.robot_type,
                 use_videos=self.spec.use_videos)
 
     def _commit(self) -> None:
         self._dataset.finalize()
         self._dataset = None
-        new = _sidecar(self.path, "new")
+        new = sidecar(self.path, "new")
         if new.exists():
             os.replace(new, self.path)  # publish a complete first version
-        _rmtree(_sidecar(self.path, "txn"))
+        _rmtree(sidecar(self.path, "txn"))
+        staging = self.path / "images"  # lerobot's per-frame PNG staging, empty once encoded
+        if staging.is_dir() and not any(p.is_file() for p in staging.rglob("*")):
+            shutil.rmtree(staging)
         for f in self._session_files:
             f.unlink(missing_ok=True)
         self._session_files = []
@@ -299,8 +306,21 @@ def _die_with_parent() -> None:
         pass
 
 
+def _quiet_encoders() -> None:
+    """SVT-AV1, FFmpeg and datasets print banners for every episode; keep errors only."""
+    os.environ.setdefault("SVT_LOG", "1")
+    os.environ.setdefault("HF_DATASETS_DISABLE_PROGRESS_BARS", "1")  # per-episode "Map" bars
+    try:
+        import av.logging
+
+        av.logging.set_level(av.logging.ERROR)
+    except ImportError:
+        pass
+
+
 def _writer_main(spec: DatasetSpec, commit_every: int, inbox, outbox) -> None:
     _die_with_parent()
+    _quiet_encoders()
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle: it drains us
     try:
         writer = DatasetWriter(spec, commit_every=commit_every)

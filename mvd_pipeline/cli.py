@@ -1,0 +1,120 @@
+"""The `mvd` command line: thin wrappers that parse, call one stage function and print the result."""
+
+from __future__ import annotations
+
+import functools
+import shlex
+import sys
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from mvd_pipeline import __version__
+from mvd_pipeline.errors import UserError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  help="mvd-pipeline: multi-camera LeRobot datasets and Multi-View Dreaming world models.")
+
+
+def _one_line_errors(command):
+    """Bad input ends in `error: ...` on one line and exit 2; Ctrl-C in exit 130."""
+
+    @functools.wraps(command)
+    def wrapper(*args, **kwargs):
+        try:
+            return command(*args, **kwargs)
+        except UserError as e:
+            typer.echo(f"error: {e}", err=True)
+            raise typer.Exit(code=e.exit_code) from None
+        except KeyboardInterrupt:
+            typer.echo("interrupted", err=True)
+            raise typer.Exit(code=130) from None
+
+    return wrapper
+
+
+@app.command()
+@_one_line_errors
+def collect(
+    task: Annotated[str, typer.Argument(help="Task name, e.g. pendulum_dual, reacher_blind, lift.")],
+    episodes: Annotated[int, typer.Option(help="Episodes to add to the dataset.")] = 10,
+    repo_id: Annotated[Optional[str], typer.Option(help="Dataset id USER/NAME, stored at ROOT/USER/NAME "
+                                                   "[default: local/TASK].")] = None,
+    root: Annotated[Path, typer.Option(help="Datasets root (LeRobot home layout).")] = Path("datasets"),
+    policy: Annotated[str, typer.Option(help="Behaviour policy.")] = "random",
+    workers: Annotated[int, typer.Option(help="Collect in this many processes, then merge.")] = 1,
+    seed: Annotated[int, typer.Option(help="Episode i is played with seed SEED + i.")] = 0,
+    video: Annotated[bool, typer.Option("--video/--no-video", help="Store images as mp4 video or PNG.")] = True,
+    episode_steps: Annotated[Optional[int], typer.Option(help="Cap on agent steps per episode.")] = None,
+    views: Annotated[Optional[str], typer.Option(help="Comma-separated cameras (default: the task's).")] = None,
+    size: Annotated[int, typer.Option(help="Image height = width in pixels.")] = 64,
+    action_repeat: Annotated[Optional[int], typer.Option(help="Simulator steps per agent step.")] = None,
+    quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
+):
+    """Record simulator episodes into a LeRobot v3 dataset (appends to an existing one)."""
+    from mvd_pipeline.data.collect import CollectConfig, collect as run_collect
+    from mvd_pipeline.data.hub import append_provenance
+
+    cfg = CollectConfig(task=task, episodes=episodes, repo_id=repo_id or f"local/{task}", root=root, policy=policy,
+                        workers=workers, seed=seed, video=video, episode_steps=episode_steps,
+                        size=size, action_repeat=action_repeat,
+                        views=views.split(",") if views else None)
+    result = run_collect(cfg, show_progress=not quiet)
+    if result.episodes_added:
+        append_provenance(result.path, {
+            "command": shlex.join(["mvd", *sys.argv[1:]]), "task": task, "policy": policy, "seed": seed,
+            "episodes_added": result.episodes_added, "version": __version__,
+            "date": datetime.now(timezone.utc).isoformat(timespec="seconds")})
+    typer.echo(f"{result.path}: {result.total_episodes} episodes (+{result.episodes_added}), "
+               f"{result.frames} new frames at {result.frames_per_second:.1f} frames/s, "
+               f"mean return {result.mean_return:.1f}")
+    if result.interrupted:
+        typer.echo("interrupted: the episode in progress was dropped; run the same command to continue",
+                   err=True)
+        raise typer.Exit(code=130)
+
+
+@app.command()
+@_one_line_errors
+def push(
+    root: Annotated[Path, typer.Argument(help="The dataset folder, or the datasets root with --repo-id.")],
+    repo_id: Annotated[str, typer.Option(help="Hub dataset id USER/NAME.")],
+    private: Annotated[bool, typer.Option(help="Create a private repository.")] = False,
+):
+    """Push a local dataset to the Hugging Face Hub (lerobot's push_to_hub, with a dataset card)."""
+    from mvd_pipeline.data.hub import push_dataset
+
+    typer.echo(push_dataset(root, repo_id, private=private))
+
+
+@app.command()
+@_one_line_errors
+def pull(
+    repo_id: Annotated[str, typer.Argument(help="Hub dataset id USER/NAME.")],
+    root: Annotated[Path, typer.Option(help="Datasets root; the dataset lands at ROOT/USER/NAME.")] = Path("datasets"),
+):
+    """Pull a dataset from the Hugging Face Hub into the datasets root."""
+    from mvd_pipeline.data.hub import pull_dataset
+
+    typer.echo(pull_dataset(repo_id, root))
+
+
+@app.command()
+@_one_line_errors
+def tasks():
+    """List the tasks with their cameras, action size and control rate."""
+    from mvd_pipeline.envs import TASKS
+
+    for spec in TASKS.values():
+        typer.echo(f"{spec.name:16s} views={','.join(spec.default_views):22s} (all: {','.join(spec.views)}) "
+                   f"action={spec.action_dim} fps={spec.fps():g}  {spec.description}")
+
+
+def main() -> None:  # pragma: no cover - console entry
+    app()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

@@ -1,0 +1,272 @@
+"""`mvd collect`: simulator episodes -> a LeRobot v3 dataset, crash-safe, in one or more processes.
+
+Episode i of a dataset is played with seed `seed + i`, so a dataset is a pure function of the
+command line whatever the number of workers: with W workers, worker k plays a contiguous block of
+episode indices into its own shard dataset, and the shards are merged in order with lerobot's
+`aggregate_datasets`.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import re
+import shutil
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+from mvd_pipeline.data.episodes import EpisodeRecord
+from mvd_pipeline.data.features import dataset_features
+from mvd_pipeline.data.writer import (BackgroundDatasetWriter, DatasetSpec, DatasetWriter,
+                                      is_lerobot_dataset, read_info, sidecar)
+from mvd_pipeline.envs import TASK_SIMULATOR, get_task_spec, make_env, resolve_views
+from mvd_pipeline.errors import UserError
+from mvd_pipeline.policies import POLICIES, make_policy
+from mvd_pipeline.progress import EpisodeProgress
+from mvd_pipeline.rollout import play_episode
+
+_REPO_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*/[A-Za-z0-9][A-Za-z0-9._-]*$")
+
+
+@dataclass
+class CollectConfig:
+    task: str
+    episodes: int
+    repo_id: str
+    root: Path = Path("datasets")
+    policy: str = "random"
+    workers: int = 1
+    seed: int = 0
+    video: bool = True
+    episode_steps: int | None = None
+    size: int = 64
+    action_repeat: int | None = None
+    views: list[str] | None = None
+
+
+@dataclass
+class CollectResult:
+    path: Path
+    episodes_added: int
+    total_episodes: int
+    frames: int
+    seconds: float
+    returns: list[float] = field(default_factory=list)
+    interrupted: bool = False
+
+    @property
+    def frames_per_second(self) -> float:
+        return self.frames / self.seconds if self.seconds > 0 else 0.0
+
+    @property
+    def mean_return(self) -> float:
+        return sum(self.returns) / len(self.returns) if self.returns else float("nan")
+
+
+def dataset_path(root: Path | str, repo_id: str) -> Path:
+    """LeRobot's home layout: the dataset `USER/NAME` lives at `ROOT/USER/NAME`."""
+    if not isinstance(repo_id, str) or not _REPO_ID.match(repo_id):
+        raise UserError(f"repo id {repo_id!r} is not of the form USER/NAME (letters, digits, '.', '_', '-')")
+    return Path(root) / repo_id
+
+
+def _validate(cfg: CollectConfig) -> Path:
+    get_task_spec(cfg.task)
+    if not isinstance(cfg.episodes, int) or cfg.episodes < 1:
+        raise UserError(f"--episodes must be a positive number of episodes to add, not {cfg.episodes}")
+    if not isinstance(cfg.workers, int) or cfg.workers < 1:
+        raise UserError(f"--workers must be at least 1, not {cfg.workers}")
+    resolve_views(get_task_spec(cfg.task), cfg.views)
+    if cfg.policy not in POLICIES:
+        raise UserError(f"unknown policy {cfg.policy!r}; known policies: {', '.join(sorted(POLICIES))}")
+    return dataset_path(cfg.root, cfg.repo_id)
+
+
+def _dataset_spec(cfg: CollectConfig, env, path: Path, repo_id: str) -> DatasetSpec:
+    task = get_task_spec(cfg.task)
+    fps = task.fps(env.action_repeat)
+    if abs(fps - round(fps)) > 1e-6:
+        raise UserError(f"action repeat {env.action_repeat} gives {fps:.3f} fps; LeRobot needs an "
+                        "integer fps, choose another --action-repeat")
+    features = dataset_features(env.views, env.size, env.state_dim, task.action_dim, cfg.video)
+    robot = "panda" if TASK_SIMULATOR[cfg.task] == "robosuite" else f"dm_control.{cfg.task.split('_')[0]}"
+    return DatasetSpec(path=path, repo_id=repo_id, features=features, fps=int(round(fps)),
+                       task=f"{cfg.task}: {task.description}", robot_type=robot, use_videos=cfg.video)
+
+
+def _make_env(cfg: CollectConfig):
+    return make_env(cfg.task, size=cfg.size, action_repeat=cfg.action_repeat, seed=cfg.seed,
+                    views=cfg.views, episode_steps=cfg.episode_steps)
+
+
+def _play_into(cfg: CollectConfig, path: Path, repo_id: str, episodes: int,
+               first_index: int | None, report, on_ready=lambda: None) -> tuple[int, bool]:
+    """Play `episodes` episodes into the dataset at `path`. Returns (dataset total, interrupted).
+
+    first_index: the episode index (hence seed) of the first episode; None continues the dataset.
+    report(episode) is called for every finished episode.
+    """
+    env = _make_env(cfg)
+    try:
+        policy = make_policy(cfg.policy, env)
+        spec = _dataset_spec(cfg, env, path, repo_id)
+        with BackgroundDatasetWriter(spec) as writer:
+            index = writer.next_episode_index if first_index is None else first_index
+            on_ready()
+            try:
+                for i in range(episodes):
+                    episode = play_episode(env, policy, seed=cfg.seed + index + i)
+                    writer.submit(episode)
+                    report(episode)
+            except KeyboardInterrupt:
+                # The episode in progress is dropped; finished ones are spooled and get written.
+                return writer.close(), True
+        return writer.final_total, False
+    finally:
+        env.close()
+
+
+def collect(cfg: CollectConfig, show_progress: bool = True) -> CollectResult:
+    """Record `cfg.episodes` new episodes of `cfg.task` into `ROOT/USER/NAME` (appending)."""
+    path = _validate(cfg)
+    start = time.perf_counter()
+    returns: list[float] = []
+    frames = 0
+    with EpisodeProgress(f"collect {cfg.task}", total=cfg.episodes, enabled=show_progress) as bar:
+
+        def report(episode: EpisodeRecord) -> None:
+            nonlocal frames
+            returns.append(episode.episode_return)
+            frames += len(episode)
+            bar.update(len(returns), frames, returns)
+
+        if cfg.workers == 1:
+            total, interrupted = _play_into(cfg, path, cfg.repo_id, cfg.episodes, None, report, bar.start)
+        else:
+            total, interrupted = _collect_parallel(cfg, path, report, bar.start)
+    return CollectResult(path=path, episodes_added=len(returns), total_episodes=total, frames=frames,
+                         seconds=time.perf_counter() - start, returns=returns, interrupted=interrupted)
+
+
+# ---------------------------------------------------------------------------------------------
+# Several workers: shard datasets merged with lerobot's aggregate_datasets.
+
+
+def _shard_main(cfg: CollectConfig, path: Path, repo_id: str, episodes: int, first_index: int, queue) -> None:
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides; it stops us via terminate
+
+    def report(episode: EpisodeRecord) -> None:
+        queue.put(("episode", len(episode), episode.episode_return))
+
+    try:
+        _play_into(cfg, path, repo_id, episodes, first_index, report)
+        queue.put(("done", str(path)))
+    except UserError as e:
+        queue.put(("error", str(e)))
+    except Exception as e:  # noqa: BLE001 - reported to the parent as one line
+        queue.put(("error", f"worker failed: {type(e).__name__}: {e}"))
+
+
+def _merge_shards(target: Path, repo_id: str, shards: list[Path]) -> None:
+    """target := target + shards (in order), swapped in atomically (the lock is held)."""
+    from lerobot.datasets.aggregate import aggregate_datasets
+
+    sources = ([target] if is_lerobot_dataset(target) else []) + [s for s in shards if is_lerobot_dataset(s)]
+    if not sources or sources == [target]:
+        return
+    merged = sidecar(target, "new")
+    aggregate_datasets(repo_ids=[f"{repo_id}-part{i}" for i in range(len(sources))], aggr_repo_id=repo_id,
+                       roots=sources, aggr_root=merged)
+    old = sidecar(target, "old")
+    if target.exists():
+        os.replace(target, old)  # recovery puts it back if we die before the next line
+    os.replace(merged, target)
+    if old.exists():
+        shutil.rmtree(old)
+
+
+def _collect_parallel(cfg: CollectConfig, path: Path, report, on_ready) -> tuple[int, bool]:
+    probe = _make_env(cfg)  # to learn the state size for the schema check
+    spec = _dataset_spec(cfg, probe, path, cfg.repo_id)
+    probe.close()
+    owner = DatasetWriter(spec)  # lock + schema check + recovery of the target for the whole run
+    try:
+        owner.replay_spool()
+        shard_root = sidecar(path, "shards")
+        plan_file = shard_root / "plan.json"
+        base = owner.committed_episodes
+        if plan_file.is_file():  # an interrupted run: keep what its workers finished
+            plan = json.loads(plan_file.read_text())
+            shard_paths = [Path(p) for p in plan["shards"]]
+            for shard in shard_paths:
+                if shard.parent.exists():
+                    _settle(replace(spec, path=shard))
+            _merge_shards(path, cfg.repo_id, shard_paths)
+            base = max(read_info(path)["total_episodes"], plan["end"])  # never reuse a planned seed
+            shutil.rmtree(shard_root)
+        counts = [cfg.episodes // cfg.workers + (k < cfg.episodes % cfg.workers) for k in range(cfg.workers)]
+        starts = [base + sum(counts[:k]) for k in range(cfg.workers)]
+        shard_paths = [shard_root / f"shard-{k}" / "data" for k in range(cfg.workers)]
+        shard_root.mkdir(parents=True, exist_ok=True)
+        plan_file.write_text(json.dumps({"shards": [str(p) for p in shard_paths], "end": base + cfg.episodes}))
+        ctx = mp.get_context("spawn")
+        queue = ctx.Queue()
+        procs = [ctx.Process(target=_shard_main, name=f"mvd-collect-{k}",
+                             args=(cfg, shard_paths[k], f"{cfg.repo_id}-shard{k}", counts[k], starts[k], queue))
+                 for k in range(cfg.workers) if counts[k] > 0]
+        for p in procs:
+            p.start()
+        on_ready()
+        done, interrupted, error = 0, False, None
+        try:
+            while done < len(procs):
+                kind, *rest = queue.get()
+                if kind == "episode":
+                    report(_Finished(*rest))
+                elif kind == "done":
+                    done += 1
+                else:
+                    error = rest[0]
+                    break
+        except KeyboardInterrupt:
+            interrupted = True
+        if error or interrupted:
+            for p in procs:
+                p.terminate()  # their finished episodes are spooled; a re-run merges them
+        for p in procs:
+            p.join()
+        if error:
+            raise UserError(error)
+        if interrupted:
+            for shard in shard_paths:
+                if shard.parent.exists():
+                    _settle(replace(spec, path=shard))
+        _merge_shards(path, cfg.repo_id, shard_paths)
+        shutil.rmtree(shard_root)
+        return read_info(path)["total_episodes"], interrupted
+    finally:
+        owner.close()
+
+
+@dataclass
+class _Finished:
+    """What a worker reports about a finished episode (enough for the progress bar)."""
+
+    frames: int
+    episode_return: float
+
+    def __len__(self) -> int:
+        return self.frames
+
+
+def _settle(spec: DatasetSpec) -> None:
+    """Roll back a half-written session of a dataset and write its spooled episodes."""
+    writer = DatasetWriter(spec)
+    try:
+        writer.replay_spool()
+    finally:
+        writer.close()

@@ -1,0 +1,143 @@
+"""`mvd push` / `mvd pull`: share datasets on the Hugging Face Hub through lerobot's own API.
+
+Everything up to the network call is ours and tested offline (the checks, the dataset card); the
+network calls are lerobot's `push_to_hub` and its download path. Offline, without a token, or
+without a network, each command ends in one line naming the cause, never a traceback.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+from mvd_pipeline.data.features import views_of
+from mvd_pipeline.data.writer import is_lerobot_dataset, read_info, sidecar, spooled_files, spool_dir
+from mvd_pipeline.errors import UserError
+
+PROVENANCE = "meta/mvd_provenance.json"  # our collection log inside the dataset (lerobot ignores it)
+PAPER = "Kinose et al., Multi-View Dreaming: Multi-View World Model with Contrastive Learning (2022)"
+
+
+def resolve_dataset_dir(root: Path | str, repo_id: str | None = None) -> Path:
+    """A dataset folder given either itself or a datasets root plus `USER/NAME`."""
+    root = Path(root)
+    if is_lerobot_dataset(root):
+        return root
+    if repo_id and is_lerobot_dataset(root / repo_id):
+        return root / repo_id
+    where = root / repo_id if repo_id else root
+    raise UserError(f"{where} is not a LeRobot dataset (no meta/info.json); pass the dataset folder "
+                    "or the datasets root with --repo-id USER/NAME")
+
+
+def read_provenance(path: Path) -> list[dict]:
+    file = path / PROVENANCE
+    return json.loads(file.read_text()) if file.is_file() else []
+
+
+def append_provenance(path: Path, entry: dict) -> None:
+    """Add one collection run to the dataset's log (atomic rewrite of a small JSON file)."""
+    runs = read_provenance(path) + [entry]
+    tmp = path / (PROVENANCE + ".tmp")
+    tmp.write_text(json.dumps(runs, indent=2))
+    os.replace(tmp, path / PROVENANCE)
+
+
+def dataset_card_text(path: Path) -> str:
+    """The description part of the dataset card: task, views, size and how it was collected."""
+    info = read_info(path)
+    tasks = _task_strings(path)
+    views = views_of(info["features"])
+    shape = info["features"][f"observation.images.{views[0]}"]["shape"] if views else None
+    lines = [
+        "Multi-view episodes recorded with [mvd-pipeline](https://github.com/) for Multi-View Dreaming.",
+        "",
+        f"- **Task:** {'; '.join(tasks) if tasks else 'unknown'}",
+        f"- **Views:** {', '.join(views)} ({shape[0]}x{shape[1]} RGB)" if shape else "- **Views:** none",
+        f"- **Episodes:** {info['total_episodes']}, **frames:** {info['total_frames']}, **fps:** {info['fps']}",
+        f"- **Robot:** {info.get('robot_type')}",
+        "- **Row convention:** observation at t, action taken at t, `next.reward`/`next.done` after it; "
+        "`next.truncated` marks time-limit ends (bootstrap through them).",
+    ]
+    runs = read_provenance(path)
+    if runs:
+        lines += ["", "### How it was collected", ""]
+        for run in runs:
+            lines.append(f"- `{run.get('command', 'mvd collect')}`: {run.get('episodes_added', '?')} episodes, "
+                         f"policy `{run.get('policy', '?')}`, seed {run.get('seed', '?')}, "
+                         f"mvd-pipeline {run.get('version', '?')}")
+    return "\n".join(lines)
+
+
+def _task_strings(path: Path) -> list[str]:
+    import pandas as pd
+
+    tasks_file = path / "meta" / "tasks.parquet"
+    if not tasks_file.is_file():
+        return []
+    return [str(t) for t in pd.read_parquet(tasks_file).index]
+
+
+def _require_online(action: str) -> None:
+    from huggingface_hub import constants
+
+    if constants.HF_HUB_OFFLINE:
+        raise UserError(f"cannot {action}: the Hub is offline (HF_HUB_OFFLINE=1); unset HF_HUB_OFFLINE "
+                        "on a machine with network access")
+
+
+def _network_error(action: str, error: Exception) -> UserError:
+    cause = str(error).splitlines()[0] if str(error) else type(error).__name__
+    return UserError(f"cannot {action}: {type(error).__name__}: {cause}; check the network, the repo id "
+                     "and your token (`hf auth login`)")
+
+
+def push_dataset(root: Path | str, repo_id: str, private: bool = False) -> str:
+    """Upload a local dataset with lerobot's `push_to_hub` and a card that says what it holds."""
+    path = resolve_dataset_dir(root, repo_id)
+    if spooled_files(spool_dir(path)) or sidecar(path, "txn").exists():
+        raise UserError(f"{path} has unfinished writes from an interrupted run; run the same `mvd collect` "
+                        "again (it finishes them) before pushing")
+    _require_online(f"push {repo_id}")
+    from huggingface_hub import get_token
+
+    if not get_token():
+        raise UserError(f"cannot push {repo_id}: no Hugging Face token; run `hf auth login` or set HF_TOKEN")
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    dataset = LeRobotDataset(repo_id, root=path)
+    info = read_info(path)
+    tags = ["mvd-pipeline", "multi-view"] + [f"view:{v}" for v in views_of(info["features"])]
+    try:
+        dataset.push_to_hub(tags=tags, private=private, dataset_description=dataset_card_text(path),
+                            paper=PAPER, allow_patterns=["meta/**", "data/**", "videos/**"])
+    except UserError:
+        raise
+    except Exception as e:  # noqa: BLE001 - every Hub failure becomes one line
+        raise _network_error(f"push {repo_id}", e) from e
+    return f"https://huggingface.co/datasets/{repo_id}"
+
+
+def pull_dataset(repo_id: str, root: Path | str = "datasets") -> Path:
+    """Download a Hub dataset into `ROOT/USER/NAME` (into a temp folder first, then renamed)."""
+    from mvd_pipeline.data.collect import dataset_path
+
+    path = dataset_path(root, repo_id)
+    if is_lerobot_dataset(path):
+        return path  # already here: reading it needs no network
+    if path.exists():
+        raise UserError(f"{path} exists but is not a LeRobot dataset; remove it or choose another --root")
+    _require_online(f"pull {repo_id}")
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    staging = sidecar(path, "pull")
+    try:
+        staging.parent.mkdir(parents=True, exist_ok=True)
+        LeRobotDataset(repo_id, root=staging)  # lerobot's own download of meta, data and videos
+    except UserError:
+        raise
+    except Exception as e:  # noqa: BLE001
+        raise _network_error(f"pull {repo_id}", e) from e
+    os.replace(staging, path)
+    return path

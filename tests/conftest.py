@@ -1,0 +1,25 @@
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+# Tests never reach the Hub, and render headless.
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def run_mvd(*args: str, timeout: float = 600, env: dict | None = None, cwd: Path | None = None,
+            ) -> subprocess.CompletedProcess:
+    """Run the real `mvd` command line in a fresh process (as a user would)."""
+    full_env = {**os.environ, "HF_HUB_OFFLINE": "1", **(env or {})}
+    return subprocess.run([sys.executable, "-m", "mvd_pipeline.cli", *args], capture_output=True, text=True,
+                          timeout=timeout, env=full_env, cwd=cwd or REPO, stdin=subprocess.DEVNULL)
+
+
+@pytest.fixture
+def mvd():
+    return run_mvd
