@@ -286,6 +286,9 @@ class DatasetWriter:
 
     def close(self) -> None:
         """Release the lock. An uncommitted session stays on disk to be rolled back next time."""
+        spool = spool_dir(self.path)
+        if self._lock_file is not None and spool.is_dir() and not any(spool.iterdir()):
+            spool.rmdir()
         if self._lock_file is not None:
             self._lock_file.close()
             self._lock_file = None
