@@ -3,8 +3,14 @@
 `TASKS` and `get_task_spec` are static and import no simulator. `make_env` imports dm_control or
 robosuite lazily, so a process that only runs robosuite never loads dm_control and vice versa.
 
-Keep dm_control tasks and robosuite tasks in separate processes: their EGL rendering corrupts each
-other's frames when both live in one process (see `rendering.py`).
+All tasks render through one `rendering.CameraRenderer` (a `mujoco.Renderer`), never through
+dm_control's or robosuite's own renderers, whose EGL contexts corrupt each other's frames in one
+process. With this renderer a DMC task and a lift task built in one process give bit-identical frames
+to separate processes (checked), but the safe rule stays: one simulator per process (`TASK_SIMULATOR`
+says which), and the tests run lift in a subprocess.
+
+Also: `gym_env` (gymnasium envs `mvd/<Task>-v0`, lerobot's pixels/agent_pos convention) and
+`python -m mvd_pipeline.envs.preview TASK` (PNG of the views, to check cameras by eye).
 """
 
 from __future__ import annotations

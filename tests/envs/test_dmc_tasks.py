@@ -189,3 +189,12 @@ def test_actions_are_clipped_to_bounds(env_factory):
     assert np.array_equal(ra.state, rb.state)
     sa, sb = a.step(np.array([5.0, -9.0])), b.step(np.array([1.0, -1.0]))
     assert np.array_equal(sa.state, sb.state) and frames_equal([sa], [sb])
+
+
+def test_preview_sheet_lays_out_views_by_time(tmp_path):
+    from mvd_pipeline.envs.preview import contact_sheet, main
+
+    sheet = contact_sheet("pendulum_dual", views=["above", "beside", "front"], size=16, steps=4, every=2)
+    assert sheet.shape == (3 * 16, 3 * 16, 3) and sheet.dtype == np.uint8
+    out = main(["reacher_blind", "--size", "16", "--steps", "2", "--every", "1", "--out", str(tmp_path / "r.png")])
+    assert out.exists() and out.stat().st_size > 0
