@@ -15,6 +15,7 @@ Also: `gym_env` (gymnasium envs `mvd/<Task>-v0`, lerobot's pixels/agent_pos conv
 
 from __future__ import annotations
 
+import numbers
 from collections.abc import Sequence
 
 from mvd_pipeline.envs.base import MultiViewEnv, StepResult, TaskSpec
@@ -151,7 +152,7 @@ def resolve_views(spec: TaskSpec, views: Sequence[str] | str | None) -> tuple[st
 
 
 def _check_int(name: str, value, low: int, high: int | None = None) -> int:
-    if isinstance(value, bool) or not isinstance(value, int | float) or int(value) != value:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not float(value).is_integer():
         raise UserError(f"{name} must be an integer, not {value!r}")
     value = int(value)
     if value < low or (high is not None and value > high):

@@ -87,6 +87,8 @@ def test_view_selection():
         {"size": 15},
         {"size": 4096},
         {"size": 64.5},
+        {"size": "64"},
+        {"size": float("nan")},
         {"action_repeat": 0},
         {"episode_steps": 0},
         {"episode_steps": -3},
@@ -96,3 +98,13 @@ def test_view_selection():
 def test_bad_arguments_are_user_errors(kwargs):
     with pytest.raises(UserError):
         make_env("pendulum_single", **kwargs)
+
+
+def test_integer_like_arguments_are_accepted():
+    import numpy as np
+
+    env = make_env("reacher_single", size=np.int64(16), seed=np.int32(3), episode_steps=4.0)
+    try:
+        assert (env.size, env.episode_steps) == (16, 4) and type(env.size) is int
+    finally:
+        env.close()
