@@ -55,6 +55,13 @@ class CollectResult:
     seconds: float
     returns: list[float] = field(default_factory=list)
     interrupted: bool = False
+    startup_seconds: float = 0.0  # until the simulator(s) and the dataset writer were ready
+
+    @property
+    def steady_frames_per_second(self) -> float:
+        """Throughput once running: what a long collection converges to."""
+        busy = self.seconds - self.startup_seconds
+        return self.frames / busy if busy > 0 else 0.0
 
     @property
     def frames_per_second(self) -> float:
@@ -134,7 +141,13 @@ def collect(cfg: CollectConfig, show_progress: bool = True) -> CollectResult:
     start = time.perf_counter()
     returns: list[float] = []
     frames = 0
+    ready_at = start
     with EpisodeProgress(f"collect {cfg.task}", total=cfg.episodes, enabled=show_progress) as bar:
+
+        def on_ready() -> None:
+            nonlocal ready_at
+            ready_at = time.perf_counter()
+            bar.start()
 
         def report(episode: EpisodeRecord) -> None:
             nonlocal frames
@@ -143,11 +156,12 @@ def collect(cfg: CollectConfig, show_progress: bool = True) -> CollectResult:
             bar.update(len(returns), frames, returns)
 
         if cfg.workers == 1:
-            total, interrupted = _play_into(cfg, path, cfg.repo_id, cfg.episodes, None, report, bar.start)
+            total, interrupted = _play_into(cfg, path, cfg.repo_id, cfg.episodes, None, report, on_ready)
         else:
-            total, interrupted = _collect_parallel(cfg, path, report, bar.start)
+            total, interrupted = _collect_parallel(cfg, path, report, on_ready)
     return CollectResult(path=path, episodes_added=len(returns), total_episodes=total, frames=frames,
-                         seconds=time.perf_counter() - start, returns=returns, interrupted=interrupted)
+                         seconds=time.perf_counter() - start, returns=returns, interrupted=interrupted,
+                         startup_seconds=ready_at - start)
 
 
 # ---------------------------------------------------------------------------------------------
