@@ -30,14 +30,15 @@ from mvd_pipeline.envs.base import StepResult, TaskSpec
 from mvd_pipeline.envs.rendering import CameraRenderer, look_at
 
 # view -> (camera name, position, look-at target, vertical field of view in degrees).
-# Both aim at (-0.04, 0, 0.95): between the cube (table top z=0.8, cube centre ~0.82, x,y within
-# +-0.03) and the gripper's start (-0.11, 0, 1.01); 0.65 m away, 25 degrees above the horizontal,
-# fovy 33: the frame spans ~0.38 m at the target, table top to ~1.15 m, so the 4.2 cm cube is ~7 px
-# at 64x64 and stays in frame until lifted ~30 cm (success is 4 cm).
-_TARGET = (-0.04, 0.0, 0.95)
+# Both look from 0.65 m away, 25 degrees above the horizontal, with fovy 33: the frame spans ~0.38 m
+# at the target, from the table top to ~1.15 m, so the 4.2 cm cube is ~7 px wide at 64x64 and stays
+# in frame until lifted ~30 cm (success is 4 cm). The table top is z=0.8, the cube's centre starts at
+# ~0.82 within +-3 cm of (0, 0), the gripper at (-0.11, 0, 1.01).
 _CAMERAS = {
-    "front": ("mvd_front", (0.549, 0.0, 1.225), _TARGET, 33.0),  # +x, the far side, facing the robot
-    "side": ("mvd_side", (-0.04, -0.589, 1.225), _TARGET, 33.0),  # -y, the robot's right
+    # +x, the table's far side, facing the robot; aimed between cube and gripper
+    "front": ("mvd_front", (0.549, 0.0, 1.225), (-0.04, 0.0, 0.95), 33.0),
+    # -y, the robot's right; aimed 3 cm further toward the robot so the wandering gripper stays in view
+    "side": ("mvd_side", (-0.07, -0.589, 1.225), (-0.07, 0.0, 0.95), 33.0),
 }
 CONTROL_FREQ = 20
 _COLLISION_GEOM_GROUP = 0  # robosuite draws visual meshes from group 1 and hides collision group 0

@@ -1,4 +1,4 @@
-"""The task registry: static specs and input checks (no simulator is built here)."""
+"""The task registry: static specs and input checks (only tiny DMC envs are built here)."""
 
 from __future__ import annotations
 
