@@ -151,8 +151,18 @@ class DMCMultiViewEnv:
         )
 
     def close(self) -> None:
+        """Free the GL context and the simulator; safe to call twice."""
+        if self._env is None:
+            return
         self._renderer.close()
         self._env.close()
+        self._env = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
 
 def make_dmc_env(spec: TaskSpec, **kwargs) -> DMCMultiViewEnv:

@@ -167,8 +167,18 @@ class LiftMultiViewEnv:
         )
 
     def close(self) -> None:
+        """Free the GL context and the simulator; safe to call twice."""
+        if self._env is None:
+            return
         self._renderer.close()
         self._env.close()
+        self._env = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
 
 def make_lift_env(spec: TaskSpec, **kwargs) -> LiftMultiViewEnv:

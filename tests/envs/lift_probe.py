@@ -101,6 +101,7 @@ def main() -> dict:
     report["single_shape"] = list(capped.reset().images["front"].shape)
     report["truncated_flags"] = flags
     capped.close()
+    capped.close()  # idempotent
 
     from mvd_pipeline.envs.gym_env import make_gym_env
 

@@ -198,3 +198,9 @@ def test_preview_sheet_lays_out_views_by_time(tmp_path):
     assert sheet.shape == (3 * 16, 3 * 16, 3) and sheet.dtype == np.uint8
     out = main(["reacher_blind", "--size", "16", "--steps", "2", "--every", "1", "--out", str(tmp_path / "r.png")])
     assert out.exists() and out.stat().st_size > 0
+
+
+def test_close_twice_and_context_manager():
+    with make_env("reacher_single", size=16) as env:
+        env.reset()
+    env.close()  # already closed: no error
