@@ -69,7 +69,9 @@ class ConvEncoder(nn.Module):
         self.out_dim = ch * 16
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net(x).flatten(1)
+        # channels-last activations: oneDNN's (and cuDNN's) fast path, ~1.5-3x on the CPU convs.
+        # Weights stay in the default layout, so checkpoints see plain contiguous tensors.
+        return self.net(x.contiguous(memory_format=torch.channels_last)).flatten(1)
 
 
 class ChannelNorm(nn.LayerNorm):
@@ -104,8 +106,8 @@ class ConvDecoder(nn.Module):
         self.net = nn.Sequential(*layers)
 
     def forward(self, feat: torch.Tensor) -> torch.Tensor:
-        x = self.inp(feat).reshape(-1, self.top, 4, 4)
-        return self.net(x)
+        x = self.inp(feat).reshape(-1, self.top, 4, 4).contiguous(memory_format=torch.channels_last)
+        return self.net(x).contiguous()
 
 
 def random_shift(images: torch.Tensor, pad: int) -> torch.Tensor:

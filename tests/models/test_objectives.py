@@ -1,0 +1,115 @@
+import torch
+
+from mvd_pipeline.models.objectives import ContrastiveHead, image_log_loss, multiview_info_nce
+
+
+def reference_nce(anchors, targets, mask=None):
+    """Brute-force multi-view InfoNCE from the definition: positives of anchor i are targets[i, v]
+    for every present view v; negatives are targets[j, v'] for every j != i and present v'."""
+    n, v, p = targets.shape
+    mask = torch.ones(n, v, dtype=torch.bool) if mask is None else mask
+    losses = []
+    for i in range(n):
+        negatives = [anchors[i] @ targets[j, w] / p**0.5 for j in range(n) for w in range(v) if j != i and mask[j, w]]
+        terms = []
+        for w in range(v):
+            if not mask[i, w]:
+                continue
+            pos = anchors[i] @ targets[i, w] / p**0.5
+            terms.append(-pos + torch.logsumexp(torch.stack([pos] + negatives), 0))
+        losses.append(torch.stack(terms).mean())
+    return torch.stack(losses).mean()
+
+
+def test_info_nce_lower_when_embeddings_match_than_when_shuffled():
+    g = torch.Generator().manual_seed(0)
+    states = torch.randn(32, 16, generator=g) * 3
+    matched = states[:, None, :].repeat(1, 2, 1) + 0.1 * torch.randn(32, 2, 16, generator=g)
+    shuffled = matched[torch.randperm(32, generator=g)]
+    good, acc_good = multiview_info_nce(states[None], matched)
+    bad, acc_bad = multiview_info_nce(states[None], shuffled)
+    assert good.item() < bad.item() - 1.0
+    assert acc_good.item() > 0.9 and acc_bad.item() < 0.3
+
+
+def test_multiview_positive_set_is_same_time_any_view():
+    g = torch.Generator().manual_seed(1)
+    anchors, targets = torch.randn(6, 8, generator=g), torch.randn(6, 3, 8, generator=g)
+    loss, _ = multiview_info_nce(anchors[None], targets)
+    torch.testing.assert_close(loss[0], reference_nce(anchors, targets))
+    mask = torch.rand(6, 3, generator=g) > 0.4
+    mask[:, 0] = True
+    loss, _ = multiview_info_nce(anchors[None], targets, mask)
+    torch.testing.assert_close(loss[0], reference_nce(anchors, targets, mask))
+
+
+def test_single_view_is_standard_info_nce():
+    g = torch.Generator().manual_seed(2)
+    anchors, targets = torch.randn(10, 8, generator=g), torch.randn(10, 1, 8, generator=g)
+    loss, _ = multiview_info_nce(anchors[None], targets)
+    scores = anchors @ targets[:, 0].T / 8**0.5
+    torch.testing.assert_close(loss[0], torch.nn.functional.cross_entropy(scores, torch.arange(10)))
+
+
+def test_info_nce_invariant_to_view_order():
+    g = torch.Generator().manual_seed(3)
+    anchors, targets = torch.randn(2, 12, 8, generator=g), torch.randn(12, 3, 8, generator=g)
+    mask = torch.rand(12, 3, generator=g) > 0.3
+    mask[:, 1] = True
+    perm = torch.tensor([2, 0, 1])
+    a, acc_a = multiview_info_nce(anchors, targets, mask)
+    b, acc_b = multiview_info_nce(anchors, targets[:, perm], mask[:, perm])
+    torch.testing.assert_close(a, b)
+    torch.testing.assert_close(acc_a, acc_b)
+
+
+def _head_inputs(k: int):
+    torch.manual_seed(0)
+    head = ContrastiveHead(feat_dim=10, embed_dim=7, action_dim=2, dim=6, overshooting=k)
+    feat = torch.randn(3, 5, 10, requires_grad=True)
+    embed = torch.randn(3, 5, 2, 7)
+    action = torch.randn(3, 5, 2)
+    is_first = torch.zeros(3, 5, dtype=torch.bool)
+    is_first[:, 0] = True
+    return head, feat, embed, action, is_first
+
+
+def test_overshooting_k0_equals_one_step_loss():
+    head, feat, embed, action, is_first = _head_inputs(0)
+    loss, _ = head.loss(feat, embed, action, is_first)
+    assert loss.shape == (1,)
+    states = head.state_proj(feat).reshape(1, 15, -1)
+    targets = head.embed_proj(embed).reshape(15, 2, -1)
+    torch.testing.assert_close(loss, multiview_info_nce(states, targets)[0])
+    # the one-step term does not depend on how far one overshoots
+    head3 = ContrastiveHead(10, 7, 2, 6, overshooting=3)
+    head3.load_state_dict(head.state_dict())
+    torch.testing.assert_close(head3.loss(feat, embed, action, is_first)[0][0], loss[0])
+
+
+def test_overshooting_adds_terms_with_gradients():
+    head, feat, embed, action, is_first = _head_inputs(2)
+    loss, accuracy = head.loss(feat, embed, action, is_first)
+    assert loss.shape == (3,) and accuracy.shape == (3,)
+    loss[1:].sum().backward()
+    assert head.dyn_state.weight.grad.abs().sum() > 0
+    assert head.dyn_action.weight.grad.abs().sum() > 0
+    assert feat.grad.abs().sum() > 0
+
+
+def test_overshooting_skips_predictions_across_episode_starts():
+    head, feat, embed, action, is_first = _head_inputs(2)
+    is_first[:, 3] = True
+    _, valid = head.overshoot(head.state_proj(feat), action, is_first)
+    # k = 1 at t: valid iff t >= 1 and t is not an episode start
+    assert valid[1, 0].tolist() == [False, True, True, False, True]
+    # k = 2 at t: valid iff t >= 2 and no start in (t-2, t]
+    assert valid[2, 0].tolist() == [False, False, True, False, False]
+
+
+def test_image_loss_leaves_missing_views_out():
+    pred, target = torch.zeros(4, 6, 8, 8), torch.zeros(4, 6, 8, 8)
+    target[:, 3:] = 1.0  # view 2 is all wrong
+    mask = torch.tensor([[True, False]] * 4)
+    assert image_log_loss(pred, target, 2, mask).item() == 0.0
+    assert image_log_loss(pred, target, 2).item() == 0.5 * 3 * 64
