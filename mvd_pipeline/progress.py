@@ -43,3 +43,29 @@ class EpisodeProgress:
 
     def __exit__(self, *exc) -> None:
         self._progress.stop()
+
+
+class StepProgress:
+    """A bar over training steps with the latest losses and updates/s."""
+
+    def __init__(self, description: str, total: int, start: int = 0, enabled: bool = True, unit: str = "step"):
+        self._progress = Progress(
+            TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn(unit + "s"),
+            TextColumn("{task.fields[rate]:>6.2f} upd/s"), TextColumn("{task.fields[info]}"), TimeElapsedColumn(),
+            console=console, disable=not enabled)
+        self._task = self._progress.add_task(description, total=total, completed=start, rate=0.0, info="")
+        self._start_step = start
+        self._start = time.perf_counter()
+
+    def update(self, step: int, info: dict[str, float] | None = None, updates: int | None = None) -> None:
+        elapsed = max(time.perf_counter() - self._start, 1e-9)
+        done = (step - self._start_step) if updates is None else updates
+        text = "  ".join(f"{k} {v:.3g}" for k, v in (info or {}).items())
+        self._progress.update(self._task, completed=step, rate=done / elapsed, info=text)
+
+    def __enter__(self) -> "StepProgress":
+        self._progress.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._progress.stop()

@@ -1,0 +1,172 @@
+"""Recipes: typed dataclass configs filled from TOML files in `recipes/` and CLI overrides.
+
+A recipe file holds every hyperparameter in sections that mirror the dataclasses:
+
+    extends = "base"            # optional: start from another recipe, then apply this file
+    method = "mvdreamingv2"
+    [train]        -> TrainConfig
+    [finetune]     -> FinetuneConfig
+    [agent]        -> AgentConfig's own fields (bf16, compile)
+    [world_model]  -> WorldModelConfig
+    [behavior]     -> BehaviorConfig
+
+`--recipe NAME` finds `recipes/NAME.toml`; `--set section.key=value` (repeatable) overrides any value
+after the files. An unknown section or key is a one-line error naming it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from mvd_pipeline.errors import UserError
+from mvd_pipeline.models.config import AgentConfig, BehaviorConfig, WorldModelConfig
+
+RECIPE_DIR = Path(__file__).resolve().parents[1] / "recipes"
+
+
+@dataclass
+class TrainConfig:
+    """Offline world-model (and actor-critic) training from a dataset."""
+
+    steps: int = 100_000  # gradient updates
+    batch_size: int = 16  # DreamerV2 DMC: 16 sequences of 50
+    seq_len: int = 50
+    train_behavior: bool = True  # also learn the actor-critic in imagination while pretraining
+    log_every: int = 100
+    eval_every: int = 5_000  # held-out metrics and the Fig. 8 picture
+    checkpoint_every: int = 5_000
+    keep_checkpoints: int = 3
+    holdout_fraction: float = 0.1  # episodes kept out of training for the evaluation metrics
+    prefetch: int = 2
+    seed: int = 0
+    device: str = "auto"  # auto | cpu | cuda
+    views: str = ""  # comma-separated subset of the dataset's cameras; "" = all
+
+
+@dataclass
+class FinetuneConfig:
+    """Online training: act in the environment, append episodes, learn in imagination."""
+
+    env_steps: int = 500_000  # budget in environment steps after action repeat (the paper's curves)
+    prefill_episodes: int = 5  # random episodes first when starting from scratch
+    train_every: int = 5  # environment steps between training phases (DreamerV2 DMC: train_every 5)
+    updates_per_train: int = 1
+    exploration_noise: float = 0.0  # Gaussian noise on the sampled action (the actor samples already)
+    eval_every: int = 10_000  # environment steps between evaluation episodes
+    eval_episodes: int = 5
+    episode_steps: int = 0  # 0 = the task's own episode length
+
+
+@dataclass
+class Recipe:
+    method: str = "mvdreamingv2"
+    train: TrainConfig = field(default_factory=TrainConfig)
+    finetune: FinetuneConfig = field(default_factory=FinetuneConfig)
+    agent: AgentConfig = field(default_factory=AgentConfig)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "Recipe":
+        recipe = cls()
+        _apply(recipe, _sections_of(data), source="config")
+        return recipe
+
+
+def _section_targets(recipe: Recipe) -> dict[str, object]:
+    return {"train": recipe.train, "finetune": recipe.finetune, "agent": recipe.agent,
+            "world_model": recipe.agent.world_model, "behavior": recipe.agent.behavior}
+
+
+def _sections_of(data: dict) -> dict:
+    """Accept both a recipe file's layout and `Recipe.to_dict()` (agent nests its parts)."""
+    data = dict(data)
+    agent = dict(data.get("agent", {}))
+    for part in ("world_model", "behavior"):
+        if isinstance(agent.get(part), dict):
+            data[part] = {**agent.pop(part), **data.get(part, {})}
+    data["agent"] = agent
+    return data
+
+
+def _coerce(value, annotation, where: str):
+    kind = {"int": int, "float": float, "bool": bool, "str": str}.get(str(annotation), annotation)
+    if kind is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    if kind in (int, float, bool, str) and not (isinstance(value, kind) and not (kind is int and isinstance(value, bool))):
+        raise UserError(f"recipe value {where} = {value!r} should be of type {kind.__name__}")
+    return value
+
+
+def _apply(recipe: Recipe, data: dict, source: str) -> None:
+    targets = _section_targets(recipe)
+    for key, value in data.items():
+        if key in ("extends",):
+            continue
+        if key == "method":
+            recipe.method = _coerce(value, str, "method")
+            continue
+        if key not in targets or not isinstance(value, dict):
+            raise UserError(f"unknown recipe section {key!r} in {source}; known: method, {', '.join(targets)}")
+        target = targets[key]
+        fields = {f.name: f for f in dataclasses.fields(target) if f.name not in ("world_model", "behavior")}
+        hints = typing.get_type_hints(type(target))
+        for name, item in value.items():
+            if name not in fields:
+                raise UserError(f"unknown recipe key {key}.{name} in {source}; known keys in [{key}]: "
+                                f"{', '.join(fields)}")
+            setattr(target, name, _coerce(item, hints[name], f"{key}.{name}"))
+
+
+def find_recipe(name: str | Path) -> Path:
+    path = Path(name)
+    candidates = [path, RECIPE_DIR / path, RECIPE_DIR / f"{name}.toml"]
+    for candidate in candidates:
+        if candidate.is_file():
+            return candidate
+    known = ", ".join(sorted(p.stem for p in RECIPE_DIR.glob("*.toml"))) if RECIPE_DIR.is_dir() else "none"
+    raise UserError(f"no recipe {str(name)!r}; known recipes in {RECIPE_DIR}: {known}")
+
+
+def _read_recipe_file(path: Path, seen: tuple[Path, ...] = ()) -> list[tuple[Path, dict]]:
+    if path in seen:
+        raise UserError(f"recipe {path} extends itself (through {' -> '.join(map(str, seen))})")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise UserError(f"recipe {path} is not valid TOML: {e}") from None
+    chain = []
+    if "extends" in data:
+        chain = _read_recipe_file(find_recipe(data["extends"]), seen + (path,))
+    return chain + [(path, data)]
+
+
+def parse_override(text: str) -> tuple[str, str, object]:
+    """`section.key=value` (value as a TOML literal, else a string) -> (section, key, value)."""
+    if "=" not in text or "." not in text.split("=", 1)[0]:
+        raise UserError(f"override {text!r} is not of the form section.key=value (e.g. world_model.deter=512)")
+    dotted, raw = text.split("=", 1)
+    section, key = dotted.strip().split(".", 1)
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return section, key, value
+
+
+def load_recipe(name: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> Recipe:
+    """Defaults, then the recipe file chain (base first), then `section.key=value` overrides."""
+    recipe = Recipe()
+    if name is not None:
+        for path, data in _read_recipe_file(find_recipe(name)):
+            _apply(recipe, data, source=str(path))
+    for text in overrides:
+        section, key, value = parse_override(text)
+        data = {"method": value} if (section, key) == ("recipe", "method") else {section: {key: value}}
+        _apply(recipe, data, source="--set")
+    return recipe

@@ -1,0 +1,1 @@
+"""Training stages: pretrain (offline, from a dataset), finetune (online), evaluation."""

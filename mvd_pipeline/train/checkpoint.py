@@ -1,0 +1,136 @@
+"""Checkpoints: safetensors for every tensor, JSON for everything else; never a pickle.
+
+Layout of one checkpoint (`RUN/checkpoints/step-000001000/`):
+  model.safetensors      the agent's state dict (world model + actor-critic)
+  training.safetensors   optimiser moments and step counts, the torch RNG state
+  state.json             format tag, step counters, the agent's description (method, sizes, views),
+                         the recipe, the dataset id, optimiser hyperparameters, the sampler RNG
+A checkpoint is written into a temp folder and renamed into place, so a kill never leaves a
+half-written one; the newest `keep` are kept.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file, save_file
+
+from mvd_pipeline.errors import UserError
+
+FORMAT = "mvd-checkpoint/1"
+_PREFIX = "step-"
+
+
+@dataclass
+class Checkpoint:
+    path: Path
+    state: dict  # state.json
+    model: dict[str, torch.Tensor]
+    training: dict[str, torch.Tensor]
+
+    @property
+    def step(self) -> int:
+        return int(self.state["step"])
+
+    @property
+    def agent_description(self) -> dict:
+        return self.state["agent"]
+
+
+def _split_optimizer(name: str, state: dict, tensors: dict[str, torch.Tensor]) -> dict:
+    """Optimiser state dict -> tensors (into `tensors`) + a JSON-able remainder."""
+    meta = {"param_groups": state["param_groups"], "state": {}}
+    for pid, slots in state["state"].items():
+        meta["state"][str(pid)] = {}
+        for slot, value in slots.items():
+            if torch.is_tensor(value):
+                tensors[f"{name}/{pid}/{slot}"] = value.detach().cpu().contiguous()
+                meta["state"][str(pid)][slot] = {"tensor": f"{name}/{pid}/{slot}"}
+            else:
+                meta["state"][str(pid)][slot] = {"value": value}
+    return meta
+
+
+def _join_optimizer(meta: dict, tensors: dict[str, torch.Tensor]) -> dict:
+    state = {}
+    for pid, slots in meta["state"].items():
+        state[int(pid)] = {slot: (tensors[v["tensor"]] if "tensor" in v else v["value"]) for slot, v in slots.items()}
+    return {"state": state, "param_groups": meta["param_groups"]}
+
+
+def save_checkpoint(run_dir: Path, step: int, learner, extra: dict, keep: int = 3) -> Path:
+    """Write `RUN/checkpoints/step-N/` atomically; prune all but the newest `keep`."""
+    root = Path(run_dir) / "checkpoints"
+    root.mkdir(parents=True, exist_ok=True)
+    final = root / f"{_PREFIX}{step:09d}"
+    tmp = root / f".{final.name}.tmp-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    model = {k: v.detach().cpu().contiguous() for k, v in learner.agent.state_dict().items()}
+    training: dict[str, torch.Tensor] = {"rng/torch": torch.get_rng_state()}
+    optimizers = {name: _split_optimizer(name, opt.state_dict(), training)
+                  for name, opt in learner.optimizers.items()}
+    save_file(model, tmp / "model.safetensors")
+    save_file(training, tmp / "training.safetensors")
+    state = {"format": FORMAT, "step": step, "agent": learner.agent.describe(), "optimizers": optimizers, **extra}
+    (tmp / "state.json").write_text(json.dumps(state, indent=1))
+    if final.exists():  # the same step saved again (e.g. Ctrl-C right after a periodic save)
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+    for old in list_checkpoints(run_dir)[:-keep]:
+        shutil.rmtree(old)
+    return final
+
+
+def list_checkpoints(run_dir: Path) -> list[Path]:
+    root = Path(run_dir) / "checkpoints"
+    if not root.is_dir():
+        return []
+    return sorted(p for p in root.iterdir() if p.is_dir() and p.name.startswith(_PREFIX)
+                  and (p / "state.json").is_file())
+
+
+def latest_checkpoint(run_dir: Path) -> Path | None:
+    found = list_checkpoints(run_dir)
+    return found[-1] if found else None
+
+
+def resolve_checkpoint(path: Path | str) -> Path:
+    """A checkpoint folder, or a run folder (its newest checkpoint)."""
+    path = Path(path)
+    if (path / "state.json").is_file():
+        return path
+    newest = latest_checkpoint(path)
+    if newest is None:
+        raise UserError(f"{path} is not an mvd checkpoint or run (no checkpoints/step-*/state.json); "
+                        "pass a run folder written by `mvd pretrain` or `mvd finetune`")
+    return newest
+
+
+def load_checkpoint(path: Path | str) -> Checkpoint:
+    path = resolve_checkpoint(path)
+    try:
+        state = json.loads((path / "state.json").read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise UserError(f"{path}/state.json is unreadable ({e}); it is not an mvd checkpoint") from None
+    if state.get("format") != FORMAT:
+        raise UserError(f"{path} is not an mvd checkpoint (format {state.get('format')!r}, expected {FORMAT!r})")
+    try:
+        model = load_file(path / "model.safetensors")
+        training = load_file(path / "training.safetensors")
+    except Exception as e:  # noqa: BLE001 - a corrupt file is bad input, one line
+        raise UserError(f"checkpoint {path} is corrupt ({type(e).__name__}: {e}); use an older one") from None
+    return Checkpoint(path=path, state=state, model=model, training=training)
+
+
+def restore_learner(learner, checkpoint: Checkpoint) -> None:
+    """Load weights, optimiser moments and the torch RNG into a learner built with the same shapes."""
+    learner.agent.load_state_dict(checkpoint.model)
+    for name, opt in learner.optimizers.items():
+        opt.load_state_dict(_join_optimizer(checkpoint.state["optimizers"][name], checkpoint.training))
+    torch.set_rng_state(checkpoint.training["rng/torch"])

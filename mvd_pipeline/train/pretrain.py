@@ -1,0 +1,220 @@
+"""`mvd pretrain`: a LeRobot dataset -> a world model (and actor-critic) checkpoint, offline.
+
+dataset -> episode cache (decoded once, memory-mapped) -> sequence sampler -> Learner.update
+-> metrics (JSONL + TensorBoard), held-out metrics and the Fig. 8 picture every `eval_every`,
+checkpoints every `checkpoint_every` (atomic, newest kept), `--resume` from the newest.
+
+Data-parallel: started under `torchrun --nproc-per-node N`, every rank samples its own batches
+(seed + rank), gradients are averaged with one all-reduce per optimiser step (gloo on CPU, NCCL on
+CUDA), rank 0 logs and writes checkpoints. The learner calls loss methods rather than a module's
+forward, so instead of wrapping it in `DistributedDataParallel` we average the gradients ourselves
+before clipping: the same arithmetic as DDP, one flat all-reduce per optimiser.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from mvd_pipeline.config import Recipe
+from mvd_pipeline.errors import UserError
+from mvd_pipeline.progress import StepProgress, console
+from mvd_pipeline.train.checkpoint import latest_checkpoint, load_checkpoint, restore_learner, save_checkpoint
+from mvd_pipeline.train.diagnostics import held_out_metrics, reconstruction_figure
+from mvd_pipeline.train.metrics_log import MetricsLog
+
+
+class NonFiniteLoss(UserError):
+    pass
+
+
+@dataclass
+class PretrainResult:
+    run_dir: Path
+    step: int
+    checkpoint: Path | None
+    metrics: Path
+    pictures: list[Path]
+    interrupted: bool = False
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise UserError("--device cuda was asked for but no CUDA device is available; use --device cpu or auto")
+    if name not in ("cpu",) and not name.startswith("cuda"):
+        raise UserError(f"unknown device {name!r}; use auto, cpu or cuda")
+    return torch.device(name)
+
+
+# ---------------------------------------------------------------------------------------------
+# torch.distributed
+
+
+@dataclass
+class Distributed:
+    rank: int = 0
+    world: int = 1
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    def average_gradients(self, params: list[torch.nn.Parameter]) -> None:
+        """One flat all-reduce: every rank ends with the mean gradient (what DDP computes)."""
+        if self.world == 1:
+            return
+        import torch.distributed as dist
+
+        grads = [p.grad for p in params if p.grad is not None]
+        if not grads:
+            return
+        flat = torch.cat([g.reshape(-1) for g in grads])
+        dist.all_reduce(flat)
+        flat /= self.world
+        offset = 0
+        for g in grads:
+            g.copy_(flat[offset:offset + g.numel()].view_as(g))
+            offset += g.numel()
+
+    def broadcast_parameters(self, module: torch.nn.Module) -> None:
+        if self.world == 1:
+            return
+        import torch.distributed as dist
+
+        for tensor in list(module.parameters()) + list(module.buffers()):
+            dist.broadcast(tensor.data, src=0)
+
+
+def init_distributed(device: torch.device) -> Distributed:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return Distributed()
+    import torch.distributed as dist
+
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    return Distributed(rank=dist.get_rank(), world=dist.get_world_size())
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+def _check_finite(metrics: dict[str, float], step: int, last_checkpoint: Path | None) -> None:
+    for name, value in metrics.items():
+        if not math.isfinite(value):
+            kept = f"the last good checkpoint is {last_checkpoint}" if last_checkpoint else "no checkpoint was written yet"
+            raise NonFiniteLoss(f"loss term {name} became {value} at step {step}; the run stopped and {kept} "
+                                "(try a lower world_model.lr or --set agent.bf16=false)")
+
+
+def _update(learner, batch: dict, train_behavior: bool) -> dict[str, float]:
+    if train_behavior:
+        return learner.update(batch)
+    learner.agent.train()
+    _, metrics = learner.train_world_model(batch)
+    names = list(metrics)
+    return dict(zip(names, torch.stack([metrics[k].detach().float().reshape(()) for k in names]).tolist()))
+
+
+def _progress_info(metrics: dict[str, float]) -> dict[str, float]:
+    keys = ("model_loss", "nce_accuracy", "image_loss", "kl", "reward_loss", "actor_loss", "critic_loss")
+    return {k: metrics[k] for k in keys if k in metrics}
+
+
+def pretrain(dataset: str | Path, recipe: Recipe, out: Path, resume: bool = False, root: Path = Path("datasets"),
+             show_progress: bool = True) -> PretrainResult:
+    from mvd_pipeline.data.sampler import EpisodeCache, SequenceSampler, open_dataset, split_episodes
+    from mvd_pipeline.models import build_agent, get_method
+
+    get_method(recipe.method)  # unknown method: one line before any work
+    train = recipe.train
+    if train.steps < 1 or train.batch_size < 1 or train.seq_len < 2:
+        raise UserError("train.steps and train.batch_size must be >= 1 and train.seq_len >= 2")
+    out = Path(out)
+    previous = latest_checkpoint(out)
+    if previous is not None and not resume:
+        raise UserError(f"{out} already holds a run (newest checkpoint {previous.name}); pass --resume to "
+                        "continue it or choose another --out")
+    checkpoint = load_checkpoint(previous) if (resume and previous is not None) else None
+    if checkpoint is not None and checkpoint.agent_description["method"] != recipe.method:
+        raise UserError(f"cannot resume {out}: its checkpoint is a {checkpoint.agent_description['method']} model, "
+                        f"not {recipe.method}; pass --method {checkpoint.agent_description['method']} or another --out")
+    device = resolve_device(train.device)
+    dist = init_distributed(device)
+
+    path = open_dataset(dataset, root)
+    views = [v for v in train.views.split(",") if v] or None
+    if checkpoint is not None:
+        views = checkpoint.state["dataset"]["views"]
+    cache = EpisodeCache.build(path, views=views, image_size=64 if checkpoint is None
+                               else checkpoint.agent_description["image_size"], show_progress=show_progress and dist.main)
+    train_episodes, held_out = split_episodes(cache.num_episodes, train.holdout_fraction, seed=train.seed)
+
+    agent_config = dataclasses.replace(recipe.agent, device=str(device))
+    agent = build_agent(recipe.method, len(cache.views), cache.action_dim, cache.image_size, agent_config)
+    if checkpoint is not None and checkpoint.agent_description != agent.describe():
+        raise UserError(f"cannot resume {out}: the recipe or dataset gives another model shape than its checkpoint; "
+                        "resume with the same --recipe, --set values and dataset views")
+    from mvd_pipeline.models import Learner
+
+    learner = Learner(agent)
+    learner.gradient_sync = dist.average_gradients
+    step = 0
+    if checkpoint is not None:
+        restore_learner(learner, checkpoint)
+        step = checkpoint.step
+    else:
+        torch.manual_seed(train.seed)
+    dist.broadcast_parameters(agent)
+
+    # A resumed run draws new batches (seed depends on the step), reproducibly.
+    sampler = SequenceSampler(cache, train.batch_size, train.seq_len, seed=train.seed + 1000 * dist.rank + step,
+                              device=device, prefetch=train.prefetch, episodes=train_episodes)
+    eval_sampler = SequenceSampler(cache, min(train.batch_size, 8), train.seq_len, seed=train.seed + 7,
+                                   device=device, prefetch=0, episodes=held_out or train_episodes)
+    extra = {"recipe": recipe.to_dict(), "kind": "pretrain",
+             "dataset": {"path": str(path), "views": list(cache.views), "image_size": cache.image_size,
+                         "action_dim": cache.action_dim, "episodes": cache.num_episodes, "frames": cache.num_frames}}
+    log = MetricsLog(out, enabled=dist.main)
+    pictures: list[Path] = []
+    last = previous if checkpoint is not None else None
+    interrupted = False
+    if dist.main:
+        console.print(f"pretrain {recipe.method} on {path} ({cache.num_episodes} episodes, views "
+                      f"{','.join(cache.views)}; {len(held_out)} held out) -> {out}, device {device}"
+                      + (f", {dist.world} processes" if dist.world > 1 else ""))
+    try:
+        with StepProgress(f"pretrain {recipe.method}", total=train.steps, start=step,
+                          enabled=show_progress and dist.main) as bar:
+            while step < train.steps:
+                metrics = _update(learner, sampler.sample(), train.train_behavior)
+                step += 1
+                _check_finite(metrics, step, last)
+                bar.update(step, _progress_info(metrics))
+                if dist.main and (step % train.log_every == 0 or step == train.steps):
+                    log.write(step, metrics)
+                if dist.main and (step % train.eval_every == 0 or step == train.steps):
+                    batch = eval_sampler.sample()
+                    log.write(step, held_out_metrics(agent, batch), prefix="eval")
+                    picture = reconstruction_figure(agent, batch, out / "pictures" / f"step-{step:09d}.png",
+                                                    list(cache.views))
+                    pictures.append(picture)
+                if dist.main and (step % train.checkpoint_every == 0 or step == train.steps):
+                    last = save_checkpoint(out, step, learner, extra, keep=train.keep_checkpoints)
+    except KeyboardInterrupt:
+        interrupted = True
+        if dist.main and step > 0:
+            last = save_checkpoint(out, step, learner, extra, keep=train.keep_checkpoints)
+    finally:
+        sampler.close()
+        eval_sampler.close()
+        log.close()
+    return PretrainResult(run_dir=out, step=step, checkpoint=last, metrics=log.path, pictures=pictures,
+                          interrupted=interrupted)
