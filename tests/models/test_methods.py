@@ -1,0 +1,160 @@
+import dataclasses
+import json
+import math
+
+import pytest
+import torch
+
+from helpers_models import random_batch, tiny_config
+from mvd_pipeline.errors import UserError
+from mvd_pipeline.models import METHODS, Learner, build_agent
+
+METHOD_NAMES = list(METHODS)
+
+
+def test_table_has_the_six_methods():
+    assert METHOD_NAMES == ["dreamer", "dreamerv2", "dreaming", "dreamingv2", "mvdreaming", "mvdreamingv2"]
+
+
+def test_unknown_method_lists_the_known_ones():
+    with pytest.raises(UserError) as err:
+        build_agent("dreamerv9", 2, 2, 16, tiny_config())
+    message = str(err.value)
+    assert "\n" not in message and "dreamerv9" in message
+    assert all(name in message for name in METHOD_NAMES)
+
+
+@pytest.mark.parametrize("method", METHOD_NAMES)
+@pytest.mark.parametrize("views", [1, 2, 3])
+def test_shapes_and_a_full_update(method, views):
+    torch.manual_seed(0)
+    agent = build_agent(method, views, 2, 16, tiny_config())
+    learner = Learner(agent)
+    batch = random_batch(v=views, mask=views > 1)
+    metrics = learner.update(batch)
+    expected = {"kl", "kl_loss", "reward_loss", "model_loss", "decoder_loss", "actor_loss", "critic_loss", "actor_entropy"}
+    if "dreaming" in method:
+        expected |= {"nce", "nce_accuracy", "nce_overshoot"}
+    else:
+        expected |= {"image_loss"}
+    assert expected <= set(metrics)
+    assert all(math.isfinite(v) for v in metrics.values()), metrics
+
+    state = agent.initial_state(2)
+    assert state["deter"].shape == (2, 24)
+    stoch = 6 if METHODS[method].latent == "gaussian" else 24
+    assert state["stoch"].shape == (2, stoch)
+    mask = batch["view_mask"][:, 0] if views > 1 else None
+    state = agent.observe(state, batch["images"][:, 0], batch["action"][:, 0], batch["is_first"][:, 0], mask)
+    action = agent.act(state, deterministic=False)
+    assert action.shape == (2, 2) and action.abs().max() <= 1
+    assert agent.act(state, deterministic=True).shape == (2, 2)
+    pictures = agent.decode(state)
+    assert pictures.shape == (2, views, 3, 16, 16) and 0 <= pictures.min() and pictures.max() <= 1
+    imagined = agent.imagine(state, torch.zeros(2, 5, 2))
+    assert imagined["deter"].shape == (2, 5, 24)
+    prediction = agent.open_loop_prediction(batch, context=2)
+    assert prediction["model"].shape == prediction["truth"].shape == (2, 4, views, 3, 16, 16)
+
+
+@pytest.mark.parametrize("method", ["mvdreaming", "mvdreamingv2"])
+def test_poe_leaves_a_masked_camera_out(method):
+    torch.manual_seed(0)
+    agent = build_agent(method, 2, 2, 16, tiny_config())
+    batch = random_batch(v=2)
+    images = batch["images"][:, 0]
+    other = images.clone()
+    other[:, 1] = 255 - other[:, 1]
+    mask = torch.tensor([[True, False], [True, False]])
+    first = torch.ones(2, dtype=torch.bool)
+    a = agent.observe(agent.initial_state(2), images, torch.zeros(2, 2), first, mask, sample=False)
+    b = agent.observe(agent.initial_state(2), other, torch.zeros(2, 2), first, mask, sample=False)
+    torch.testing.assert_close(a, b)
+    c = agent.observe(agent.initial_state(2), other, torch.zeros(2, 2), first, None, sample=False)
+    assert not torch.allclose(a["stoch"], c["stoch"])
+    with pytest.raises(UserError):
+        agent.observe(agent.initial_state(2), images, torch.zeros(2, 2), first, torch.tensor([[True, False], [False, False]]))
+    with pytest.raises(UserError):
+        Learner(agent).update(dict(batch, view_mask=torch.zeros(2, 4, 2, dtype=torch.bool)))
+
+
+@pytest.mark.parametrize("method", ["dreamingv2", "mvdreaming"])
+def test_detached_decoder_leaves_world_model_gradients_unchanged(method):
+    agent = build_agent(method, 2, 2, 16, tiny_config())
+    wm = agent.world_model
+    batch = random_batch(v=2)
+
+    def grads(probe: bool):
+        wm.zero_grad(set_to_none=True)
+        torch.manual_seed(7)
+        loss, *_ = wm.loss(batch, probe_decoder=probe)
+        loss.backward()
+        return {n: None if p.grad is None else p.grad.clone() for n, p in wm.named_parameters()}
+
+    with_probe, without = grads(True), grads(False)
+    for name, g in with_probe.items():
+        if name.startswith("decoder."):
+            assert g is not None and g.abs().sum() > 0, name
+            assert without[name] is None
+        else:
+            torch.testing.assert_close(g, without[name], msg=name)
+
+
+def test_reconstruction_decoder_trains_the_model():
+    agent = build_agent("dreamerv2", 1, 2, 16, tiny_config())
+    loss, metrics, *_ = agent.world_model.loss(random_batch(v=1))
+    loss.backward()
+    assert agent.world_model.encoder.net[0].weight.grad.abs().sum() > 0
+    assert agent.world_model.rssm.gru.linear.weight.grad.abs().sum() > 0
+
+
+def test_behavior_step_trains_only_actor_and_critic():
+    torch.manual_seed(0)
+    agent = build_agent("mvdreamingv2", 2, 2, 16, tiny_config())
+    learner = Learner(agent)
+    start, _ = learner.train_world_model(random_batch(v=2))
+    before = {n: p.clone() for n, p in agent.world_model.named_parameters()}
+    actor_before = [p.clone() for p in agent.behavior.actor.parameters()]
+    learner.train_behavior(start)
+    for n, p in agent.world_model.named_parameters():
+        torch.testing.assert_close(p, before[n])
+    assert any((a != b).any() for a, b in zip(actor_before, agent.behavior.actor.parameters()))
+
+
+def test_bf16_update_runs_on_cpu():
+    torch.manual_seed(0)
+    agent = build_agent("mvdreamingv2", 2, 2, 16, tiny_config(bf16=True))
+    metrics = Learner(agent).update(random_batch(v=2, mask=True))
+    assert all(math.isfinite(v) for v in metrics.values())
+
+
+def test_checkpoint_state_is_tensors_and_json():
+    from safetensors.torch import load_file, save_file
+
+    agent = build_agent("mvdreaming", 2, 3, 16, tiny_config())
+    learner = Learner(agent)
+    learner.update(random_batch(v=2, a=3))
+    tensors = agent.state_dict()
+    assert all(isinstance(t, torch.Tensor) for t in tensors.values())
+    import tempfile, os
+
+    with tempfile.TemporaryDirectory() as d:
+        save_file(tensors, os.path.join(d, "agent.safetensors"))
+        loaded = load_file(os.path.join(d, "agent.safetensors"))
+    description = json.loads(json.dumps(agent.describe()))
+    assert description["method"] == "mvdreaming"
+    again = build_agent(description["method"], description["num_views"], description["action_dim"], description["image_size"], tiny_config())
+    again.load_state_dict(loaded)
+    for name, t in again.state_dict().items():
+        torch.testing.assert_close(t, tensors[name])
+    opt = learner.state_dict()["optimizers"]["model"]
+    json.dumps(opt["param_groups"])  # hyper-parameters are plain values
+    assert all(isinstance(v, torch.Tensor) for s in opt["state"].values() for v in s.values())
+
+
+def test_config_is_replace_friendly():
+    config = tiny_config()
+    changed = dataclasses.replace(config, world_model=dataclasses.replace(config.world_model, deter=16))
+    agent = build_agent("dreamer", 1, 2, 16, changed)
+    assert agent.world_model.rssm.deter == 16
+    assert agent.config.world_model.latent == "gaussian"
