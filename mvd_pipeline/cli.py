@@ -101,6 +101,63 @@ def pull(
     typer.echo(pull_dataset(repo_id, root))
 
 
+def _recipe(recipe: Optional[str], method: Optional[str], overrides: list[str], **flags):
+    """The recipe file, then --set overrides, then the dedicated flags (the most specific wins)."""
+    from mvd_pipeline.config import load_recipe
+
+    extra = [f"{key}={value!r}" if isinstance(value, str) else f"{key}={str(value).lower()}"
+             for key, value in flags.items() if value is not None]
+    loaded = load_recipe(recipe, [*overrides, *extra])
+    if method:
+        loaded.method = method
+    return loaded
+
+
+SetOption = Annotated[Optional[list[str]], typer.Option("--set", help="Override a recipe value: section.key=value "
+                                                         "(repeatable), e.g. --set world_model.deter=512.")]
+
+
+@app.command()
+@_one_line_errors
+def pretrain(
+    dataset: Annotated[str, typer.Option(help="Dataset folder, or a Hub repo id USER/NAME (pulled into --root).")],
+    out: Annotated[Path, typer.Option(help="Run folder: checkpoints, metrics.jsonl, tensorboard/, pictures/.")],
+    method: Annotated[Optional[str], typer.Option(help="One of the six methods [default: the recipe's].")] = None,
+    recipe: Annotated[Optional[str], typer.Option(help="Recipe name in recipes/ or a TOML path.")] = "base",
+    steps: Annotated[Optional[int], typer.Option(help="Total gradient updates (train.steps).")] = None,
+    resume: Annotated[bool, typer.Option(help="Continue the run in --out from its newest checkpoint.")] = False,
+    device: Annotated[Optional[str], typer.Option(help="auto, cpu or cuda (train.device).")] = None,
+    seed: Annotated[Optional[int], typer.Option(help="train.seed")] = None,
+    views: Annotated[Optional[str], typer.Option(help="Comma-separated cameras of the dataset to use.")] = None,
+    root: Annotated[Path, typer.Option(help="Datasets root for Hub ids.")] = Path("datasets"),
+    overrides: SetOption = None,
+    quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
+):
+    """Pretrain a world model (and actor-critic) offline on a LeRobot dataset."""
+    from mvd_pipeline.train.pretrain import pretrain as run_pretrain
+
+    loaded = _recipe(recipe, method, overrides or [], **{"train.steps": steps, "train.device": device,
+                                                         "train.seed": seed, "train.views": views})
+    result = run_pretrain(dataset, loaded, out, resume=resume, root=root, show_progress=not quiet)
+    typer.echo(f"run {result.run_dir}: step {result.step}, checkpoint {result.checkpoint}")
+    typer.echo(f"metrics {result.metrics}" + (f", pictures {result.pictures[-1]}" if result.pictures else ""))
+    if result.interrupted:
+        typer.echo("interrupted: checkpoint written; continue with --resume", err=True)
+        raise typer.Exit(code=130)
+
+
+@app.command()
+@_one_line_errors
+def plot(
+    run: Annotated[Path, typer.Argument(help="A run folder with metrics.jsonl.")],
+    out: Annotated[Optional[Path], typer.Option(help="PNG path [default: RUN/curves.png].")] = None,
+):
+    """Draw a run's learning curves (losses, NCE accuracy, returns) from its metrics.jsonl."""
+    from mvd_pipeline.train.plots import plot_run
+
+    typer.echo(plot_run(run, out))
+
+
 @app.command()
 @_one_line_errors
 def tasks():
