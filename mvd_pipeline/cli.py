@@ -148,6 +148,76 @@ def pretrain(
 
 @app.command()
 @_one_line_errors
+def finetune(
+    task: Annotated[str, typer.Option(help="Task to act in, e.g. pendulum_dual.")],
+    dataset: Annotated[Path, typer.Option(help="Dataset folder ROOT/USER/NAME that fresh episodes are appended to.")],
+    out: Annotated[Path, typer.Option(help="Run folder for checkpoints and metrics.")],
+    from_run: Annotated[Optional[Path], typer.Option("--from", help="A pretrained run (or checkpoint) to start from.")] = None,
+    from_scratch: Annotated[bool, typer.Option(help="Start from a fresh model (needs --method or the recipe's).")] = False,
+    method: Annotated[Optional[str], typer.Option(help="Method, with --from-scratch.")] = None,
+    env_steps: Annotated[Optional[int], typer.Option(help="Budget in environment steps (finetune.env_steps).")] = None,
+    recipe: Annotated[Optional[str], typer.Option(help="Recipe name in recipes/ or a TOML path.")] = "base",
+    episode_steps: Annotated[Optional[int], typer.Option(help="Cap on agent steps per episode.")] = None,
+    resume: Annotated[bool, typer.Option(help="Continue the run in --out (same env-step counter).")] = False,
+    device: Annotated[Optional[str], typer.Option(help="auto, cpu or cuda.")] = None,
+    seed: Annotated[Optional[int], typer.Option(help="train.seed")] = None,
+    overrides: SetOption = None,
+    quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
+):
+    """Train online: act with the actor, append episodes to the dataset, learn in imagination."""
+    from mvd_pipeline.train.finetune import finetune as run_finetune
+
+    loaded = _recipe(recipe, method, overrides or [], **{"finetune.env_steps": env_steps, "train.device": device,
+                                                         "train.seed": seed, "finetune.episode_steps": episode_steps})
+    result = run_finetune(task, out, loaded, dataset, from_run=from_run, from_scratch=from_scratch, resume=resume,
+                          show_progress=not quiet)
+    typer.echo(f"run {result.run_dir}: {result.env_steps} env steps, {result.episodes} episodes appended to "
+               f"{result.dataset}; checkpoint {result.checkpoint}")
+    if result.eval_returns:
+        step, value = result.eval_returns[-1]
+        typer.echo(f"evaluation return {value:.1f} at env step {step}")
+    if result.interrupted:
+        typer.echo("interrupted: continue with --resume", err=True)
+        raise typer.Exit(code=130)
+
+
+@app.command(name="eval")
+@_one_line_errors
+def evaluate(
+    run: Annotated[Path, typer.Argument(help="A run folder (its newest checkpoint) or a checkpoint folder.")],
+    task: Annotated[str, typer.Option(help="Task to evaluate on.")],
+    episodes: Annotated[int, typer.Option(help="Evaluation episodes (deterministic actor).")] = 10,
+    views: Annotated[Optional[str], typer.Option(help="Cameras the agent may use (a subset of the model's).")] = None,
+    video: Annotated[Optional[Path], typer.Option(help="Write an mp4 of the first episode here.")] = None,
+    drop_each_view: Annotated[bool, typer.Option(help="Also evaluate with each camera left out in turn.")] = False,
+    episode_steps: Annotated[Optional[int], typer.Option(help="Cap on agent steps per episode.")] = None,
+    json_out: Annotated[Optional[Path], typer.Option("--json", help="Summary path [default: RUN/eval/<views>.json].")] = None,
+    device: Annotated[str, typer.Option(help="cpu or cuda.")] = "cpu",
+):
+    """Evaluate a trained agent: mean +- std return, a JSON summary, a video, missing-camera study."""
+    from mvd_pipeline.train.evaluate import evaluate as run_eval, write_json_atomic
+
+    present = views.split(",") if views else None
+    results = [run_eval(run, task, episodes, present, video, episode_steps=episode_steps, device=device)]
+    if drop_each_view:
+        for dropped in results[0].views:
+            keep = [v for v in results[0].views if v != dropped]
+            if keep:
+                results.append(run_eval(run, task, episodes, keep, None, episode_steps=episode_steps, device=device))
+    run_dir = run if (Path(run) / "checkpoints").is_dir() else Path(results[0].checkpoint).parents[1]
+    summary = {"task": task, "results": [r.to_dict() for r in results]}
+    name = "all" if present is None else "+".join(present)
+    path = write_json_atomic(json_out or Path(run_dir) / "eval" / f"{task}-{name}.json", summary)
+    for r in results:
+        typer.echo(f"{r.method} on {task}, views {','.join(r.present):24s} return {r.mean:8.1f} +- {r.std:6.1f} "
+                   f"over {len(r.returns)} episodes")
+    if results[0].video:
+        typer.echo(f"video {results[0].video}")
+    typer.echo(f"summary {path}")
+
+
+@app.command()
+@_one_line_errors
 def plot(
     run: Annotated[Path, typer.Argument(help="A run folder with metrics.jsonl.")],
     out: Annotated[Optional[Path], typer.Option(help="PNG path [default: RUN/curves.png].")] = None,

@@ -58,6 +58,7 @@ class FinetuneConfig:
     exploration_noise: float = 0.0  # Gaussian noise on the sampled action (the actor samples already)
     eval_every: int = 10_000  # environment steps between evaluation episodes
     eval_episodes: int = 5
+    checkpoint_every: int = 10_000  # environment steps between checkpoints (taken at episode ends)
     episode_steps: int = 0  # 0 = the task's own episode length
 
 

@@ -91,16 +91,22 @@ def _validate(cfg: CollectConfig) -> Path:
     return dataset_path(cfg.root, cfg.repo_id)
 
 
-def _dataset_spec(cfg: CollectConfig, env, path: Path, repo_id: str) -> DatasetSpec:
-    task = get_task_spec(cfg.task)
+def dataset_spec_for_env(task_name: str, env, path: Path, repo_id: str, video: bool = True) -> DatasetSpec:
+    """The dataset schema an env's episodes are written with (collect and finetune share it)."""
+    task = get_task_spec(task_name)
     fps = task.fps(env.action_repeat)
     if abs(fps - round(fps)) > 1e-6:
         raise UserError(f"action repeat {env.action_repeat} gives {fps:.3f} fps; LeRobot needs an "
                         "integer fps, choose another --action-repeat")
-    features = dataset_features(env.views, env.size, env.state_dim, task.action_dim, cfg.video)
-    robot = "panda" if TASK_SIMULATOR[cfg.task] == "robosuite" else f"dm_control.{cfg.task.split('_')[0]}"
+    features = dataset_features(env.views, env.size, env.state_dim, task.action_dim, video)
+    robot = "panda" if TASK_SIMULATOR[task_name] == "robosuite" else f"dm_control.{task_name.split('_')[0]}"
     return DatasetSpec(path=path, repo_id=repo_id, features=features, fps=int(round(fps)),
-                       task=f"{cfg.task}: {task.description}", robot_type=robot, use_videos=cfg.video)
+                       task=f"{task_name}: {task.description}", robot_type=robot, use_videos=video)
+
+
+def repo_id_of(path: Path) -> str:
+    """`ROOT/USER/NAME` -> `USER/NAME` (LeRobot's home layout)."""
+    return f"{path.parent.name}/{path.name}"
 
 
 def _make_env(cfg: CollectConfig):
@@ -118,7 +124,7 @@ def _play_into(cfg: CollectConfig, path: Path, repo_id: str, episodes: int,
     env = _make_env(cfg)
     try:
         policy = make_policy(cfg.policy, env)
-        spec = _dataset_spec(cfg, env, path, repo_id)
+        spec = dataset_spec_for_env(cfg.task, env, path, repo_id, cfg.video)
         with BackgroundDatasetWriter(spec) as writer:
             index = writer.next_episode_index if first_index is None else first_index
             on_ready()
@@ -205,7 +211,7 @@ def _merge_shards(target: Path, repo_id: str, shards: list[Path]) -> None:
 
 def _collect_parallel(cfg: CollectConfig, path: Path, report, on_ready) -> tuple[int, bool]:
     probe = _make_env(cfg)  # to learn the state size for the schema check
-    spec = _dataset_spec(cfg, probe, path, cfg.repo_id)
+    spec = dataset_spec_for_env(cfg.task, probe, path, cfg.repo_id, cfg.video)
     probe.close()
     owner = DatasetWriter(spec)  # lock + schema check + recovery of the target for the whole run
     try:

@@ -134,3 +134,18 @@ def restore_learner(learner, checkpoint: Checkpoint) -> None:
     for name, opt in learner.optimizers.items():
         opt.load_state_dict(_join_optimizer(checkpoint.state["optimizers"][name], checkpoint.training))
     torch.set_rng_state(checkpoint.training["rng/torch"])
+
+
+def agent_from_checkpoint(checkpoint: Checkpoint, device: str = "cpu"):
+    """Rebuild the agent a checkpoint describes and load its weights."""
+    import dataclasses
+
+    from mvd_pipeline.config import Recipe
+    from mvd_pipeline.models import build_agent
+
+    description = checkpoint.agent_description
+    recipe = Recipe.from_dict({"agent": description["config"]})
+    agent = build_agent(description["method"], description["num_views"], description["action_dim"],
+                        description["image_size"], dataclasses.replace(recipe.agent, device=str(device)))
+    agent.load_state_dict(checkpoint.model)
+    return agent

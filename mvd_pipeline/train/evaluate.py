@@ -1,0 +1,142 @@
+"""`mvd eval`: returns of a trained agent, a JSON summary, a video, and the missing-camera study.
+
+The environment renders every camera the model was trained on; `present` names the ones the agent
+may use. Multi-view (PoE) methods fuse only the present views (the fusion mask); the stacked-view
+baselines get black images for the missing ones. `--drop-each-view` evaluates all views, then each
+view left out in turn: the robustness study no published Multi-View Dreaming system reports.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from mvd_pipeline.envs import get_task_spec, make_env
+from mvd_pipeline.errors import UserError
+from mvd_pipeline.rollout import play_episode
+from mvd_pipeline.train.agent_policy import AgentPolicy
+from mvd_pipeline.train.checkpoint import agent_from_checkpoint, load_checkpoint
+
+EVAL_SEED = 1_000_000  # evaluation episodes use seeds no collection run reaches by default
+
+
+@dataclass
+class EvalResult:
+    task: str
+    checkpoint: str
+    step: int
+    method: str
+    views: list[str]
+    present: list[str]
+    returns: list[float] = field(default_factory=list)
+    video: str | None = None
+
+    @property
+    def mean(self) -> float:
+        return float(np.mean(self.returns))
+
+    @property
+    def std(self) -> float:
+        return float(np.std(self.returns))
+
+    def to_dict(self) -> dict:
+        return {**asdict(self), "mean": self.mean, "std": self.std, "episodes": len(self.returns)}
+
+
+def check_task_views(task: str, views: list[str]) -> None:
+    spec = get_task_spec(task)
+    missing = [v for v in views if v not in spec.views]
+    if missing:
+        raise UserError(f"task {task!r} has no camera {missing[0]!r} that the checkpoint was trained on "
+                        f"(model views: {', '.join(views)}; task views: {', '.join(spec.views)}); "
+                        "evaluate on the task the model was trained for")
+
+
+def write_json_atomic(path: Path, data) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(data, indent=2))
+    os.replace(tmp, path)
+    return path
+
+
+def write_video(path: Path, frames: list[np.ndarray], fps: int) -> Path:
+    """H.264 mp4 (yuv420p, playable everywhere) through PyAV; written to a temp name, then renamed."""
+    import av
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
+    height, width = frames[0].shape[:2]
+    with av.open(str(tmp), mode="w") as container:
+        stream = container.add_stream("libx264", rate=fps)
+        stream.width, stream.height, stream.pix_fmt = width, height, "yuv420p"
+        stream.options = {"crf": "18"}
+        for frame in frames:
+            for packet in stream.encode(av.VideoFrame.from_ndarray(frame, format="rgb24")):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+    os.replace(tmp, path)
+    return path
+
+
+def _video_frames(episode, views: list[str], present: list[str], reconstructions: list[np.ndarray]) -> list[np.ndarray]:
+    """Per step: the cameras side by side (absent ones black), then each view reconstructed from the
+    fused latent; upscaled 2x (nearest) for viewing."""
+    frames = []
+    for t, recon in enumerate(reconstructions):
+        cams = [episode.images[v][t] if v in present else np.zeros_like(episode.images[v][t]) for v in views]
+        row = np.concatenate(cams + list(recon), axis=1)
+        frames.append(np.repeat(np.repeat(row, 2, axis=0), 2, axis=1))
+    return frames
+
+
+def evaluate_agent(agent, task: str, views: list[str], episodes: int, present: list[str] | None = None,
+                   seed: int = EVAL_SEED, episode_steps: int | None = None, video: Path | None = None,
+                   action_repeat: int | None = None) -> tuple[list[float], str | None]:
+    """Deterministic-actor returns over `episodes`; optionally a video of the first episode."""
+    check_task_views(task, views)
+    present = list(views) if present is None else present
+    env = make_env(task, views=views, seed=seed, episode_steps=episode_steps, action_repeat=action_repeat)
+    try:
+        policy = AgentPolicy(agent, views, deterministic=True, present=present,
+                             record_reconstructions=video is not None)
+        returns, video_path = [], None
+        for i in range(episodes):
+            episode = play_episode(env, policy, seed=seed + i)
+            returns.append(episode.episode_return)
+            if i == 0 and video is not None:
+                fps = int(round(get_task_spec(task).fps(env.action_repeat)))
+                video_path = str(write_video(Path(video), _video_frames(episode, views, present,
+                                                                         policy.reconstructions), fps))
+                policy.record_reconstructions = False
+        return returns, video_path
+    finally:
+        env.close()
+
+
+def evaluate(run: Path, task: str, episodes: int = 10, present: list[str] | None = None,
+             video: Path | None = None, seed: int = EVAL_SEED, episode_steps: int | None = None,
+             device: str = "cpu") -> EvalResult:
+    if episodes < 1:
+        raise UserError(f"--episodes must be at least 1, not {episodes}")
+    checkpoint = load_checkpoint(run)
+    views = list(checkpoint.state["dataset"]["views"])
+    check_task_views(task, views)
+    if present is not None:
+        unknown = [v for v in present if v not in views]
+        if unknown or not present:
+            raise UserError(f"--views {','.join(present) or '(none)'}: the model's cameras are {', '.join(views)}; "
+                            "name at least one of them")
+    agent = agent_from_checkpoint(checkpoint, device)
+    agent.eval()
+    action_repeat = checkpoint.state.get("env", {}).get("action_repeat")
+    returns, video_path = evaluate_agent(agent, task, views, episodes, present, seed, episode_steps, video,
+                                         action_repeat)
+    return EvalResult(task=task, checkpoint=str(checkpoint.path), step=checkpoint.step,
+                      method=checkpoint.agent_description["method"], views=views,
+                      present=list(present or views), returns=returns, video=video_path)

@@ -1,0 +1,194 @@
+"""`mvd finetune`: online Dreamer-style training with fresh rollouts appended to the dataset.
+
+Loop (budgets in environment steps after action repeat, like the paper's curves):
+  act in the real environment with the current actor (sampling, optional noise) while filtering the
+  fused posterior online -> every `train_every` env steps `updates_per_train` learner updates
+  (world model, then actor-critic in imagination) on windows sampled from the dataset's cache ->
+  every finished episode is spooled and appended to the LeRobot dataset by the background writer,
+  and appended to the cache, so the sampler sees it at once without decoding anything again ->
+  evaluation episodes with the deterministic actor every `eval_every` env steps -> checkpoints at
+  episode ends every `checkpoint_every` env steps; `--resume` continues the env-step counter.
+
+Process layout: the environment and the learner share the main process and alternate (as
+DreamerV2's `train_every`); the dataset writer runs in its own process. On two cores the learner's
+torch kernels already use both, so a separate environment process would only contend with it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from mvd_pipeline.config import Recipe
+from mvd_pipeline.data.collect import dataset_spec_for_env, repo_id_of
+from mvd_pipeline.data.episodes import EpisodeBuffer
+from mvd_pipeline.data.writer import BackgroundDatasetWriter, is_lerobot_dataset
+from mvd_pipeline.envs import get_task_spec, make_env
+from mvd_pipeline.errors import UserError
+from mvd_pipeline.policies import RandomPolicy
+from mvd_pipeline.progress import StepProgress, console
+from mvd_pipeline.rollout import play_episode
+from mvd_pipeline.train.agent_policy import AgentPolicy
+from mvd_pipeline.train.checkpoint import (agent_from_checkpoint, latest_checkpoint, load_checkpoint,
+                                           restore_learner, save_checkpoint)
+from mvd_pipeline.train.evaluate import check_task_views, evaluate_agent
+from mvd_pipeline.train.metrics_log import MetricsLog
+from mvd_pipeline.train.pretrain import _check_finite, _progress_info, resolve_device
+
+
+@dataclass
+class FinetuneResult:
+    run_dir: Path
+    env_steps: int
+    episodes: int
+    dataset: Path
+    checkpoint: Path | None
+    eval_returns: list[tuple[int, float]]
+    interrupted: bool = False
+
+
+def _start(task: str, out: Path, recipe: Recipe, from_run: Path | None, from_scratch: bool, resume: bool,
+           device: torch.device):
+    """(learner, views, counters, kind) from a resumed finetune run, a pretrained run, or scratch."""
+    from mvd_pipeline.models import Learner, build_agent
+
+    previous = latest_checkpoint(out)
+    if previous is not None and not resume:
+        raise UserError(f"{out} already holds a run (newest checkpoint {previous.name}); pass --resume to "
+                        "continue it or choose another --out")
+    if previous is not None:
+        source = load_checkpoint(previous)
+        if source.state.get("kind") != "finetune":
+            raise UserError(f"{out} holds a {source.state.get('kind')} run, not a finetune run; choose another --out")
+    elif from_run is not None:
+        source = load_checkpoint(from_run)
+    elif from_scratch:
+        source = None
+    else:
+        raise UserError("say where the model comes from: --from runs/NAME (a pretrained run) or --from-scratch")
+    if source is None:
+        views = list(get_task_spec(task).default_views)
+        agent = build_agent(recipe.method, len(views), get_task_spec(task).action_dim, 64,
+                            dataclasses.replace(recipe.agent, device=str(device)))
+        return Learner(agent), views, {"env_steps": 0, "episodes": 0, "updates": 0}
+    views = list(source.state["dataset"]["views"])
+    check_task_views(task, views)
+    if source.agent_description["action_dim"] != get_task_spec(task).action_dim:
+        raise UserError(f"the checkpoint acts in {source.agent_description['action_dim']} dimensions but task "
+                        f"{task!r} has {get_task_spec(task).action_dim}; finetune on the task it was trained for")
+    agent = agent_from_checkpoint(source, device)
+    learner = Learner(agent)
+    restore_learner(learner, source)
+    counters = source.state.get("counters", {"env_steps": 0, "episodes": 0, "updates": source.step})
+    return learner, views, dict(counters)
+
+
+def finetune(task: str, out: Path, recipe: Recipe, dataset: Path, from_run: Path | None = None,
+             from_scratch: bool = False, resume: bool = False, show_progress: bool = True) -> FinetuneResult:
+    from mvd_pipeline.data.sampler import EpisodeCache, SequenceSampler
+
+    ft, train = recipe.finetune, recipe.train
+    get_task_spec(task)
+    if ft.env_steps < 1 or ft.train_every < 1:
+        raise UserError("finetune.env_steps and finetune.train_every must be at least 1")
+    out, dataset = Path(out), Path(dataset)
+    device = resolve_device(train.device)
+    if from_scratch or resume:
+        torch.manual_seed(train.seed)
+    learner, views, counters = _start(task, out, recipe, from_run, from_scratch, resume, device)
+    agent = learner.agent
+    episode_steps = ft.episode_steps or None
+    env = make_env(task, views=views, seed=train.seed, episode_steps=episode_steps)
+    spec = dataset_spec_for_env(task, env, dataset, repo_id_of(dataset), video=True)
+    if is_lerobot_dataset(dataset):  # keep the storage kind of an existing dataset
+        from mvd_pipeline.data.writer import read_info
+
+        stored = {ft_["dtype"] for k, ft_ in read_info(dataset)["features"].items() if k.startswith("observation.images.")}
+        spec = dataset_spec_for_env(task, env, dataset, repo_id_of(dataset), video="video" in stored)
+
+    log = MetricsLog(out)
+    eval_returns: list[tuple[int, float]] = []
+    last = None
+    interrupted = False
+    try:
+        # Prefill: random episodes until the dataset holds some (from scratch on a new dataset).
+        with BackgroundDatasetWriter(spec) as writer:
+            missing = max(0, ft.prefill_episodes - writer.next_episode_index)
+            random_policy = RandomPolicy(env)
+            for _ in range(missing):
+                episode = play_episode(env, random_policy, seed=train.seed + writer.next_episode_index)
+                writer.submit(episode)
+        cache = EpisodeCache.build(dataset, views=views, image_size=agent.image_size, show_progress=show_progress)
+        if cache.action_dim != agent.action_dim:
+            raise UserError(f"dataset {dataset} has {cache.action_dim}-dim actions, the model {agent.action_dim}")
+        sampler = SequenceSampler(cache, train.batch_size, train.seq_len, seed=train.seed + counters["env_steps"],
+                                  device=device, prefetch=0)
+        policy = AgentPolicy(agent, views, deterministic=False, exploration_noise=ft.exploration_noise)
+        extra = {"recipe": recipe.to_dict(), "kind": "finetune", "task": task,
+                 "env": {"action_repeat": env.action_repeat, "episode_steps": env.episode_steps},
+                 "dataset": {"path": str(dataset), "views": views, "image_size": agent.image_size,
+                             "action_dim": agent.action_dim}}
+        next_eval = (counters["env_steps"] // ft.eval_every + 1) * ft.eval_every
+        next_checkpoint = (counters["env_steps"] // ft.checkpoint_every + 1) * ft.checkpoint_every
+        console.print(f"finetune {agent.method} on {task} (views {','.join(views)}) from env step "
+                      f"{counters['env_steps']}; episodes appended to {dataset}; run {out}")
+        start = time.perf_counter()
+        metrics: dict[str, float] = {}
+        with BackgroundDatasetWriter(spec) as writer, StepProgress(
+                f"finetune {agent.method}", total=ft.env_steps, start=counters["env_steps"],
+                enabled=show_progress, unit="env step") as bar:
+            while counters["env_steps"] < ft.env_steps:
+                seed = train.seed + writer.next_episode_index
+                buffer = EpisodeBuffer(seed=seed)
+                policy.reset(seed)
+                observation = env.reset(seed=seed)
+                while True:
+                    action = policy.act(observation)
+                    outcome = env.step(action)
+                    buffer.add(observation, action, outcome)
+                    counters["env_steps"] += 1
+                    if counters["env_steps"] % ft.train_every == 0:
+                        for _ in range(ft.updates_per_train):
+                            metrics = learner.update(sampler.sample())
+                            counters["updates"] += 1
+                            _check_finite(metrics, counters["updates"], last)
+                        bar.update(counters["env_steps"], _progress_info(metrics), updates=counters["updates"])
+                    if outcome.done:
+                        break
+                    observation = outcome
+                episode = buffer.finish()
+                writer.submit(episode)
+                cache.append_episode(episode)
+                counters["episodes"] += 1
+                log.write(counters["env_steps"], {"episode_return": episode.episode_return,
+                                                  "episode_length": len(episode), **metrics,
+                                                  "env_steps_per_s": counters["env_steps"] / (time.perf_counter() - start)})
+                info = {"return": episode.episode_return, **_progress_info(metrics)}
+                bar.update(counters["env_steps"], info, updates=counters["updates"])
+                done = counters["env_steps"] >= ft.env_steps
+                if counters["env_steps"] >= next_eval or done:
+                    returns, _ = evaluate_agent(agent, task, views, ft.eval_episodes, episode_steps=episode_steps,
+                                                seed=10_000_000 + counters["env_steps"])
+                    mean = sum(returns) / len(returns)
+                    eval_returns.append((counters["env_steps"], mean))
+                    log.write(counters["env_steps"], {"return": mean, "return_std": float(torch.tensor(returns).std(
+                        unbiased=False)) if len(returns) > 1 else 0.0}, prefix="eval")
+                    next_eval += ft.eval_every * max(1, math.ceil((counters["env_steps"] - next_eval + 1) / ft.eval_every))
+                if counters["env_steps"] >= next_checkpoint or done:
+                    last = save_checkpoint(out, counters["updates"], learner, {**extra, "counters": counters},
+                                           keep=train.keep_checkpoints)
+                    next_checkpoint += ft.checkpoint_every * max(
+                        1, math.ceil((counters["env_steps"] - next_checkpoint + 1) / ft.checkpoint_every))
+    except KeyboardInterrupt:
+        interrupted = True  # finished episodes are in the dataset; the newest checkpoint stays
+    finally:
+        env.close()
+        log.close()
+    return FinetuneResult(run_dir=out, env_steps=counters["env_steps"], episodes=counters["episodes"],
+                          dataset=dataset, checkpoint=last or latest_checkpoint(out), eval_returns=eval_returns,
+                          interrupted=interrupted)
