@@ -10,7 +10,9 @@ centre (the cube starts within +-3 cm of it, the gripper 20 cm above), close eno
            the occlusion the paper's multi-view setting is about).
 
 Settings: OSC pose controller + gripper (7-dim action in [-1, 1]), shaped reward (max 1 per step),
-control at 20 Hz (25 physics steps of 2 ms each), `hard_reset=False` (a hard reset rebuilds the sim
+control at 20 Hz (25 physics steps of 2 ms each), action repeat 1, so 20 agent steps per second;
+500 agent steps (25 s) per episode by default; no terminal state (success is `info["success"]`);
+`hard_reset=False` (a hard reset rebuilds the sim
 and corrupts EGL frames; it would also invalidate the renderer), no robosuite rendering at all
 (`has_offscreen_renderer=False`, `use_camera_obs=False`): frames come from `rendering.CameraRenderer`.
 robosuite draws its random initial state from numpy's *global* RNG; the env keeps its own RNG state
@@ -31,7 +33,7 @@ from mvd_pipeline.envs.rendering import CameraRenderer, look_at
 
 # view -> (camera name, position, look-at target, vertical field of view in degrees).
 # Both look from 0.65 m away, 25 degrees above the horizontal, with fovy 33: the frame spans ~0.38 m
-# at the target, from the table top to ~1.15 m, so the 4.2 cm cube is ~7 px wide at 64x64 and stays
+# at the target, from the table top to ~1.15 m, so the 4.2 cm cube is ~8x8 px at 64x64 and stays
 # in frame until lifted ~30 cm (success is 4 cm). The table top is z=0.8, the cube's centre starts at
 # ~0.82 within +-3 cm of (0, 0), the gripper at (-0.11, 0, 1.01).
 _CAMERAS = {
