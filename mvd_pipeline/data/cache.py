@@ -508,7 +508,8 @@ class EpisodeCache:
     @classmethod
     def load_or_build(cls, dataset: str | Path, views: list[str] | str | None = None,
                       image_size=DEFAULT_IMAGE_SIZE, *, root: str | Path = "datasets",
-                      cache_dir: str | Path | None = None, progress: bool = True) -> "EpisodeCache":
+                      cache_dir: str | Path | None = None, progress: bool = True,
+                      min_views: int = 1) -> "EpisodeCache":
         """The cache of `dataset` (a folder or Hub repo id), brought up to date with it.
 
         Decodes only what is missing: everything the first time, the added episodes after episodes
@@ -517,15 +518,22 @@ class EpisodeCache:
         `image_size`: the model's (square) size; frames of another size are resized (cv2 INTER_AREA,
         non-square ones centre-cropped first) and one line says so.
         `cache_dir`: where to keep the cache instead of `.NAME.mvd-cache/` beside the dataset.
+        `min_views`: how many cameras the method needs (a UserError listing the cameras if fewer).
         """
         size = check_image_size(image_size)
         path = open_dataset(dataset, root)
         source = _read_source(path, views, size)
+        if len(source.views) < min_views:
+            available = views_of(source.info["features"])
+            raise UserError(f"the method needs {min_views} cameras but {'the chosen views are' if views else path.name + ' has'} "
+                            f"{len(source.views)} ({', '.join(source.views)}); the dataset's cameras are "
+                            f"{', '.join(available)}: choose a single-view method or a dataset with more cameras")
         base = Path(cache_dir) if cache_dir is not None else sidecar(path, "cache")
         try:
-            base.mkdir(parents=True, exist_ok=True)
-            if not os.access(base, os.W_OK | os.X_OK):
+            existing = next(p for p in [base, *base.parents] if p.exists())
+            if not os.access(existing, os.W_OK | os.X_OK):
                 raise PermissionError(13, "Permission denied")
+            base.mkdir(parents=True, exist_ok=True)
         except OSError as e:
             raise UserError(f"cannot write the episode cache at {base}: {e.strerror}; pass a writable "
                             "cache_dir (--cache-dir)") from e
@@ -727,13 +735,21 @@ class EpisodeCache:
     def _refresh(self) -> None:
         m = self._manifest
         lengths = np.asarray([e["length"] for e in m["episodes"]], np.int64)
-        self._lengths = lengths
-        self._starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64) if len(lengths) \
+        starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64) if len(lengths) \
             else np.zeros(0, np.int64)
+        lengths.setflags(write=False)
+        starts.setflags(write=False)
         self._row_bytes = dict(m["row_bytes"])
         for name in _FILES:
             if name not in self._fds:
                 self._fds[name] = os.open(self.directory / name, os.O_RDONLY)
+        # one assignment, so a sampler thread never sees lengths and starts of different versions
+        self._table = (getattr(self, "version", 0), lengths, starts, int(m["num_frames"]))
+
+    def episode_table(self) -> tuple[int, np.ndarray, np.ndarray]:
+        """(version, episode lengths, episode start rows) as one consistent, read-only snapshot."""
+        version, lengths, starts, _ = self._table
+        return version, lengths, starts
 
     @property
     def views(self) -> list[str]:
@@ -749,20 +765,20 @@ class EpisodeCache:
 
     @property
     def num_episodes(self) -> int:
-        return len(self._lengths)
+        return len(self._table[1])
 
     @property
     def num_frames(self) -> int:
-        return int(self._manifest["num_frames"])
+        return self._table[3]
 
     @property
     def episode_lengths(self) -> np.ndarray:
-        return self._lengths.copy()
+        return self._table[1].copy()
 
     @property
     def episode_starts(self) -> np.ndarray:
         """Global row of each episode's first frame."""
-        return self._starts.copy()
+        return self._table[2].copy()
 
     @property
     def frame_shape(self) -> tuple[int, int, int, int]:
@@ -800,7 +816,8 @@ class EpisodeCache:
 
     def episode(self, index: int) -> dict[str, np.ndarray]:
         """All cached rows of one episode (in RAM): images, action, reward, done, truncated."""
-        s, n = int(self._starts[index]), int(self._lengths[index])
+        _, lengths, starts, _ = self._table
+        s, n = int(starts[index]), int(lengths[index])
         out = {}
         for name, key, dtype in (("images.u8", "images", np.uint8), ("action.f32", "action", np.float32),
                                  ("reward.f32", "reward", np.float32), ("done.u8", "done", np.uint8),
@@ -885,8 +902,8 @@ class EpisodeCache:
                 for f in files.values():
                     f.close()
         self._manifest = manifest
-        self._refresh()
         self.version += 1
+        self._refresh()
         return self.num_episodes - 1
 
     def close(self) -> None:
