@@ -14,7 +14,7 @@ DEMO_REPO ?= local/demo_pendulum_dual
 .PHONY: install test demo collect bench clean help
 
 help:
-	@echo "make demo    - set up, then collect a small two-camera dataset (the main job, small default)"
+	@echo "make demo    - set up, then collect -> pretrain -> finetune -> eval on a small two-camera default"
 	@echo "make test    - set up, then run the test suite"
 	@echo "make collect TASK=pendulum_dual EPISODES=10 REPO=local/NAME - collect a dataset"
 	@echo "make bench   - benchmarks (print figures)"
@@ -32,9 +32,19 @@ $(STAMP): pyproject.toml scripts/find_python.sh scripts/install_system_deps.sh
 test: $(STAMP)
 	$(PY) -m pytest -q
 
+DEMO_RUN ?= runs/demo
+# The whole path on a small embedded default (minutes on a laptop CPU): collect -> pretrain ->
+# finetune -> eval. Re-running appends a few episodes and starts fresh runs.
 demo: $(STAMP)
 	$(VENV)/bin/mvd collect pendulum_dual --episodes 4 --episode-steps 100 --root $(DEMO_ROOT) --repo-id $(DEMO_REPO)
-	@echo "dataset: $(DEMO_ROOT)/$(DEMO_REPO)  (load it with LeRobotDataset('$(DEMO_REPO)', root='$(DEMO_ROOT)/$(DEMO_REPO)'))"
+	rm -rf $(DEMO_RUN) $(DEMO_RUN)-ft
+	$(VENV)/bin/mvd pretrain --dataset $(DEMO_ROOT)/$(DEMO_REPO) --method mvdreamingv2 --recipe smoke --steps 60 --out $(DEMO_RUN)
+	$(VENV)/bin/mvd finetune --task pendulum_dual --from $(DEMO_RUN) --dataset $(DEMO_ROOT)/$(DEMO_REPO) --recipe smoke --env-steps 200 --episode-steps 100 --out $(DEMO_RUN)-ft
+	$(VENV)/bin/mvd eval $(DEMO_RUN)-ft --task pendulum_dual --episodes 2 --episode-steps 100 --video $(DEMO_RUN)-ft/eval.mp4 --drop-each-view
+	$(VENV)/bin/mvd plot $(DEMO_RUN)
+	@echo "dataset:  $(DEMO_ROOT)/$(DEMO_REPO)   (LeRobotDataset('$(DEMO_REPO)', root='$(DEMO_ROOT)/$(DEMO_REPO)'))"
+	@echo "pretrain: $(DEMO_RUN)/checkpoints, $(DEMO_RUN)/metrics.jsonl, $(DEMO_RUN)/pictures/, $(DEMO_RUN)/curves.png"
+	@echo "finetune: $(DEMO_RUN)-ft/checkpoints, video $(DEMO_RUN)-ft/eval.mp4"
 
 TASK ?= pendulum_dual
 EPISODES ?= 10
@@ -46,6 +56,8 @@ collect: $(STAMP)
 bench: $(STAMP)
 	$(PY) bench/bench_envs.py
 	$(PY) bench/bench_collect.py
+	$(PY) bench/bench_sampler.py
+	$(PY) bench/bench_pretrain.py
 	$(PY) bench/bench_update.py
 
 clean:

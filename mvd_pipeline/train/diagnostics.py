@@ -110,7 +110,7 @@ def reconstruction_figure(agent, batch: dict, path: Path, views: list[str], fram
     open_loop_steps = np.linspace(context, t - 1, max(1, frames - len(posterior_steps))).round().astype(int)
     rows = []
     for step in list(posterior_steps) + list(open_loop_steps):
-        kind = "recon" if step < context else "open-loop"
+        kind = "rec" if step < context else "pred"
         source = recon if step < context else model
         tiles = [_label(truth[step, i], f"{name} t={step}") for i, name in enumerate(views)]
         tiles += [_label(source[step, i], f"{kind} {name}") for i, name in enumerate(views)]

@@ -90,7 +90,8 @@ def _start(task: str, out: Path, recipe: Recipe, from_run: Path | None, from_scr
 
 def finetune(task: str, out: Path, recipe: Recipe, dataset: Path, from_run: Path | None = None,
              from_scratch: bool = False, resume: bool = False, show_progress: bool = True) -> FinetuneResult:
-    from mvd_pipeline.data.sampler import EpisodeCache, SequenceSampler
+    from mvd_pipeline.data.cache import EpisodeCache
+    from mvd_pipeline.data.sampler import SequenceSampler
 
     ft, train = recipe.finetune, recipe.train
     get_task_spec(task)
@@ -123,7 +124,7 @@ def finetune(task: str, out: Path, recipe: Recipe, dataset: Path, from_run: Path
             for _ in range(missing):
                 episode = play_episode(env, random_policy, seed=train.seed + writer.next_episode_index)
                 writer.submit(episode)
-        cache = EpisodeCache.build(dataset, views=views, image_size=agent.image_size, show_progress=show_progress)
+        cache = EpisodeCache.load_or_build(dataset, views=views, image_size=agent.image_size, progress=show_progress)
         if cache.action_dim != agent.action_dim:
             raise UserError(f"dataset {dataset} has {cache.action_dim}-dim actions, the model {agent.action_dim}")
         sampler = SequenceSampler(cache, train.batch_size, train.seq_len, seed=train.seed + counters["env_steps"],

@@ -23,11 +23,13 @@ class MetricsLog:
             except ImportError:  # tensorboard is optional for the JSONL log
                 self._tb = None
 
-    def write(self, step: int, values: dict[str, float], prefix: str = "train") -> None:
+    def write(self, step: int, values: dict[str, float], prefix: str = "train", extra: dict | None = None) -> None:
+        """One row: scalar `values` (also to TensorBoard) plus JSON-able `extra` fields (JSONL only)."""
         if not self.enabled:
             return
         row = {"step": step, "time": round(time.time(), 3), "split": prefix}
         row.update({k: (float(v) if math.isfinite(float(v)) else str(v)) for k, v in values.items()})
+        row.update(extra or {})
         self._file.write(json.dumps(row) + "\n")
         self._file.flush()
         if self._tb is not None:

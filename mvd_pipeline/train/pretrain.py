@@ -83,6 +83,17 @@ class Distributed:
             g.copy_(flat[offset:offset + g.numel()].view_as(g))
             offset += g.numel()
 
+    def parameter_checksums(self, module: torch.nn.Module) -> list[float]:
+        """Every rank's sum of |parameters| (gathered): equal on all ranks when they stay in sync."""
+        local = float(sum(p.detach().double().abs().sum() for p in module.parameters()))
+        if self.world == 1:
+            return [local]
+        import torch.distributed as dist
+
+        gathered: list[float] = [0.0] * self.world
+        dist.all_gather_object(gathered, local)
+        return gathered
+
     def broadcast_parameters(self, module: torch.nn.Module) -> None:
         if self.world == 1:
             return
@@ -130,7 +141,8 @@ def _progress_info(metrics: dict[str, float]) -> dict[str, float]:
 
 def pretrain(dataset: str | Path, recipe: Recipe, out: Path, resume: bool = False, root: Path = Path("datasets"),
              show_progress: bool = True) -> PretrainResult:
-    from mvd_pipeline.data.sampler import EpisodeCache, SequenceSampler, open_dataset, split_episodes
+    from mvd_pipeline.data.cache import EpisodeCache, open_dataset, split_episodes
+    from mvd_pipeline.data.sampler import SequenceSampler
     from mvd_pipeline.models import build_agent, get_method
 
     get_method(recipe.method)  # unknown method: one line before any work
@@ -153,8 +165,9 @@ def pretrain(dataset: str | Path, recipe: Recipe, out: Path, resume: bool = Fals
     views = [v for v in train.views.split(",") if v] or None
     if checkpoint is not None:
         views = checkpoint.state["dataset"]["views"]
-    cache = EpisodeCache.build(path, views=views, image_size=64 if checkpoint is None
-                               else checkpoint.agent_description["image_size"], show_progress=show_progress and dist.main)
+    cache = EpisodeCache.load_or_build(path, views=views, image_size=64 if checkpoint is None
+                                       else checkpoint.agent_description["image_size"],
+                                       progress=show_progress and dist.main)
     train_episodes, held_out = split_episodes(cache.num_episodes, train.holdout_fraction, seed=train.seed)
 
     agent_config = dataclasses.replace(recipe.agent, device=str(device))
@@ -208,6 +221,10 @@ def pretrain(dataset: str | Path, recipe: Recipe, out: Path, resume: bool = Fals
                     pictures.append(picture)
                 if dist.main and (step % train.checkpoint_every == 0 or step == train.steps):
                     last = save_checkpoint(out, step, learner, extra, keep=train.keep_checkpoints)
+        if dist.world > 1:  # prove the ranks applied the same updates
+            checksums = dist.parameter_checksums(agent)
+            if dist.main:
+                log.write(step, {"world_size": dist.world}, prefix="dist", extra={"param_checksums": checksums})
     except KeyboardInterrupt:
         interrupted = True
         if dist.main and step > 0:
