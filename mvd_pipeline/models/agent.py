@@ -91,9 +91,7 @@ class Agent(nn.Module):
             embed = wm.encoder(x).reshape(images.shape[0], wm.experts, -1)
             keep = (~is_first).float().unsqueeze(-1)
             h, z = state["deter"], state["stoch"]
-            h, z, stats = wm.rssm._obs_step(h, z, prev_action.to(device).float(), keep, wm.rssm.post_e(embed), mask)
-            if not sample:
-                z = wm.rssm.latent.mode(stats)
+            h, z, _ = wm.rssm._obs_step(h, z, prev_action.to(device).float(), keep, wm.rssm.post_e(embed), mask, sample)
         return {"deter": h.float(), "stoch": z.float()}
 
     @torch.no_grad()

@@ -56,6 +56,10 @@ class WorldModelConfig:
     crop_pad: int = 4  # random-shift crop: pad by this many pixels (replicate), crop back
     overshooting: int = 3  # K of eq. 5: NCE terms for k = 0..K (K = 0: one-step only); our choice
     overshooting_scale: float = 1.0  # weight of each k >= 1 term relative to k = 0
+    # PoE only: drop each view from the fusion with this probability per training sequence (at least
+    # one is kept), while the NCE targets and the decoder still see every present view. Off in the
+    # paper (it is silent); on, it trains single-camera filtering for the missing-camera study.
+    view_dropout: float = 0.0
     probe_decoder: bool = True  # decoder-free methods: train a detached decoder for pictures
 
     # --- optimiser ---

@@ -175,7 +175,7 @@ class RSSM(nn.Module):
         stats = self.latent.stats(self.prior_net(h))
         return h, self.latent.sample(stats)
 
-    def _obs_step(self, h, z, action, keep, embed_proj, mask):
+    def _obs_step(self, h, z, action, keep, embed_proj, mask, sample: bool = True):
         """One filtering step. keep (B, 1) = 1 - is_first resets the state at episode starts;
         embed_proj (B, E, hidden) = W_e e for each of the E experts; mask (B, E) or None."""
         h, z, action = h * keep, z * keep, action * keep
@@ -186,18 +186,23 @@ class RSSM(nn.Module):
             stats = self.latent.fuse(stats, mask)
         else:
             stats = tuple(s.squeeze(1) for s in stats)
-        return h, self.latent.sample(stats), stats
+        return h, self.latent.sample(stats) if sample else self.latent.mode(stats), stats
 
-    def observe(self, embed, action, is_first, mask=None, state=None):
+    def observe(self, embed, action, is_first, mask=None, state=None, sample: bool = True):
         """Filter a sequence. embed (B, T, E, D), action (B, T, A) = a_{t-1}, is_first (B, T),
-        mask (B, T, E) or None. Returns h (B, T, deter), z (B, T, stoch), posterior and prior stats."""
+        mask (B, T, E) or None; sample=False filters with the posterior modes (for evaluation).
+        Returns h (B, T, deter), z (B, T, stoch), posterior and prior stats."""
         b, t = embed.shape[:2]
         h, z = state if state is not None else self.initial(b, embed.device)
         embed_proj = self.post_e(embed)  # all steps and experts at once
         keep = (~is_first).to(h.dtype).unsqueeze(-1)
         hs, zs, posts = [], [], []
         for i in range(t):
-            h, z, stats = self.obs_step(h, z, action[:, i], keep[:, i], embed_proj[:, i], None if mask is None else mask[:, i])
+            m = None if mask is None else mask[:, i]
+            if sample:
+                h, z, stats = self.obs_step(h, z, action[:, i], keep[:, i], embed_proj[:, i], m)
+            else:
+                h, z, stats = self._obs_step(h, z, action[:, i], keep[:, i], embed_proj[:, i], m, False)
             hs.append(h)
             zs.append(z)
             posts.append(stats)

@@ -73,6 +73,14 @@ class WorldModel(nn.Module):
     def expert_mask(self, view_mask: torch.Tensor | None) -> torch.Tensor | None:
         return None if (self.stacked or view_mask is None) else view_mask
 
+    def dropout_mask(self, mask: torch.Tensor | None, b: int, t: int, device) -> torch.Tensor:
+        """Fusion mask with views dropped per sequence (config.view_dropout); never empty."""
+        v = self.num_views
+        present = torch.ones(b, t, v, dtype=torch.bool, device=device) if mask is None else mask
+        keep = torch.rand(b, 1, v, device=device) >= self.config.view_dropout
+        fused = present & keep
+        return torch.where(fused.any(-1, keepdim=True), fused, present)
+
     def feat(self, h: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         return torch.cat([h, z], -1)
 
@@ -115,7 +123,8 @@ class WorldModel(nn.Module):
             embed = self.encoder(x)
         embed = embed.reshape(b, t, self.experts, -1)
         mask = self.expert_mask(view_mask)
-        h, z, post, prior = self.rssm.observe(embed, action, is_first, mask)
+        fusion_mask = self.dropout_mask(mask, b, t, device) if (self.training and c.view_dropout > 0 and not self.stacked) else mask
+        h, z, post, prior = self.rssm.observe(embed, action, is_first, fusion_mask)
         feat = self.feat(h, z)
         latent = self.rssm.latent
         kl_loss, kl = latent.kl_loss(post, prior, self.free_nats, c.kl_balance)
