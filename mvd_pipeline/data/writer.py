@@ -313,6 +313,10 @@ def _quiet_encoders() -> None:
     """SVT-AV1, FFmpeg and datasets print banners for every episode; keep errors only."""
     os.environ.setdefault("SVT_LOG", "1")
     os.environ.setdefault("HF_DATASETS_DISABLE_PROGRESS_BARS", "1")  # per-episode "Map" bars
+    import warnings
+
+    # lerobot re-enables the bars after each episode; with the variable set, datasets warns instead.
+    warnings.filterwarnings("ignore", message="Cannot enable progress bars")
     try:
         import av.logging
 

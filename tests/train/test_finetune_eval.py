@@ -1,0 +1,107 @@
+"""`mvd finetune` and `mvd eval` on pendulum_dual with a tiny model."""
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mvd_pipeline.data.collect import CollectConfig, collect
+from mvd_pipeline.train.checkpoint import load_checkpoint
+
+SMOKE = ["--recipe", "smoke", "--device", "cpu", "--quiet"]
+STEPS = 30
+
+
+@pytest.fixture(scope="module")
+def pretrained(tmp_path_factory, ) -> tuple[Path, Path]:
+    import subprocess
+    import sys
+
+    root = tmp_path_factory.mktemp("ft")
+    dataset = collect(CollectConfig(task="pendulum_dual", episodes=3, repo_id="t/pend", root=root,
+                                    episode_steps=STEPS), show_progress=False).path
+    run = root / "pre"
+    result = subprocess.run([sys.executable, "-m", "mvd_pipeline.cli", "pretrain", "--dataset", str(dataset),
+                             "--method", "mvdreamingv2", "--steps", "6", "--out", str(run), *SMOKE],
+                            capture_output=True, text=True, stdin=subprocess.DEVNULL)
+    assert result.returncode == 0, result.stderr
+    return dataset, run
+
+
+def _load(path: Path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    return LeRobotDataset(f"{path.parent.name}/{path.name}", root=path)
+
+
+def test_finetune_appends_episodes_resumes_and_eval_writes_json_and_video(pretrained, tmp_path, mvd):
+    dataset_src, run = pretrained
+    dataset = tmp_path / "t" / "pend"
+    shutil.copytree(dataset_src, dataset)
+    out = tmp_path / "ft"
+    args = ["--task", "pendulum_dual", "--dataset", str(dataset), "--out", str(out), "--episode-steps", str(STEPS),
+            "--set", "finetune.train_every=10", *SMOKE]
+    first = mvd("finetune", "--from", str(run), "--env-steps", str(2 * STEPS), *args)
+    assert first.returncode == 0, first.stderr
+    grown = _load(dataset)
+    assert grown.num_episodes == 3 + 2 and grown.num_frames == 5 * STEPS  # exactly the episodes run
+    state = load_checkpoint(out).state
+    assert state["kind"] == "finetune" and state["counters"]["env_steps"] == 2 * STEPS
+    assert state["counters"]["episodes"] == 2
+    updates = state["counters"]["updates"]
+    assert updates == 6 + 2 * STEPS // 10  # pretrained steps + one update every 10 env steps
+
+    again = mvd("finetune", "--resume", "--env-steps", str(3 * STEPS), *args)
+    assert again.returncode == 0, again.stderr
+    state = load_checkpoint(out).state
+    assert state["counters"]["env_steps"] == 3 * STEPS and state["counters"]["episodes"] == 3
+    assert _load(dataset).num_episodes == 6
+    evals = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in evals if r["split"] == "eval"][-1] == 3 * STEPS
+
+    video = tmp_path / "eval.mp4"
+    result = mvd("eval", str(out), "--task", "pendulum_dual", "--episodes", "2", "--episode-steps", str(STEPS),
+                 "--video", str(video))
+    assert result.returncode == 0, result.stderr
+    summary = json.loads((out / "eval" / "pendulum_dual-all.json").read_text())["results"][0]
+    assert summary["episodes"] == 2 and len(summary["returns"]) == 2
+    assert summary["mean"] == pytest.approx(np.mean(summary["returns"]))
+    import av
+
+    with av.open(str(video)) as container:
+        frames = [f.to_ndarray(format="rgb24") for f in container.decode(video=0)]
+    assert len(frames) == STEPS
+    assert frames[0].shape == (128, 4 * 128, 3)  # 2 cameras + 2 reconstructions, 64 px upscaled 2x
+
+
+def test_eval_with_one_camera_and_drop_each_view(pretrained, mvd, tmp_path):
+    _, run = pretrained
+    result = mvd("eval", str(run), "--task", "pendulum_dual", "--episodes", "1", "--episode-steps", "10",
+                 "--views", "beside", "--json", str(tmp_path / "one.json"))
+    assert result.returncode == 0, result.stderr
+    assert json.loads((tmp_path / "one.json").read_text())["results"][0]["present"] == ["beside"]
+    both = mvd("eval", str(run), "--task", "pendulum_dual", "--episodes", "1", "--episode-steps", "10",
+               "--drop-each-view", "--json", str(tmp_path / "drop.json"))
+    assert both.returncode == 0, both.stderr
+    presents = [r["present"] for r in json.loads((tmp_path / "drop.json").read_text())["results"]]
+    assert presents == [["above", "beside"], ["beside"], ["above"]]
+
+
+def test_bad_inputs(pretrained, mvd, tmp_path):
+    dataset, run = pretrained
+    for args, needle in (
+        (["eval", str(run), "--task", "reacher_blind"], "no camera"),
+        (["eval", str(tmp_path), "--task", "pendulum_dual"], "not an mvd checkpoint"),
+        (["eval", str(run), "--task", "pendulum_dual", "--views", "front"], "--views"),
+        (["finetune", "--task", "reacher_blind", "--from", str(run), "--dataset", str(tmp_path / "t" / "x"),
+          "--out", str(tmp_path / "o"), *SMOKE], "no camera"),
+        (["finetune", "--task", "pendulum_dual", "--from", str(tmp_path), "--dataset", str(dataset),
+          "--out", str(tmp_path / "o"), *SMOKE], "not an mvd checkpoint"),
+    ):
+        result = mvd(*args)
+        assert result.returncode == 2, (args, result.stderr[-2000:])
+        lines = result.stderr.strip().splitlines()
+        assert len(lines) == 1 and needle in lines[0], result.stderr
+    assert not (tmp_path / "o").exists() and not (tmp_path / "t").exists()
