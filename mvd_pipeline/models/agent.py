@@ -23,7 +23,6 @@ from torch import nn
 
 from mvd_pipeline.models.behavior import ActorCritic
 from mvd_pipeline.models.config import AgentConfig
-from mvd_pipeline.models.encoder import random_shift  # noqa: F401  (re-exported for tests/tools)
 from mvd_pipeline.models.world_model import WorldModel
 
 State = dict[str, torch.Tensor]  # {"deter": (B, deter), "stoch": (B, stoch)}
@@ -160,6 +159,13 @@ class Learner:
         }
         if cfg.compile:
             agent.world_model.enable_compile()
+        # Called with each optimiser's parameters between backward and clipping; data-parallel
+        # training sets it to an all-reduce that averages the gradients over processes.
+        self.gradient_sync = None
+
+    def _sync(self, params) -> None:
+        if self.gradient_sync is not None:
+            self.gradient_sync(params)
 
     def train_world_model(self, batch: dict):
         agent, wm_cfg = self.agent, self.agent.config.world_model
@@ -168,12 +174,18 @@ class Learner:
         with agent.autocast():
             loss, metrics, h, z = agent.world_model.loss(batch)
         loss.backward()
+        self._sync(self.model_params)
         metrics["model_grad_norm"] = torch.nn.utils.clip_grad_norm_(self.model_params, wm_cfg.grad_clip)
         opt.step()
-        start = (h.detach().flatten(0, 1), z.detach().flatten(0, 1))
+        # Start states for imagination; with a continuation head, a terminal start gets weight 0.
+        cont = None
+        if agent.world_model.continue_head is not None and "is_terminal" in batch:
+            cont = 1.0 - batch["is_terminal"].to(h.device).float().flatten(0, 1)
+        start = (h.detach().flatten(0, 1), z.detach().flatten(0, 1), cont)
         return start, metrics
 
     def train_behavior(self, start) -> dict[str, torch.Tensor]:
+        """start = (h (N, deter), z (N, stoch), continuation (N,) or None), detached."""
         agent, bh = self.agent, self.agent.config.behavior
         for name in ("actor", "critic"):
             self.optimizers[name].zero_grad(set_to_none=True)
@@ -182,6 +194,7 @@ class Learner:
         # Only the actor's and critic's parameters receive gradients: the world model is frozen
         # here, and autograd skips its weight gradients entirely.
         (actor_loss + critic_loss).backward(inputs=self.actor_params + self.critic_params)
+        self._sync(self.actor_params + self.critic_params)
         metrics["actor_grad_norm"] = torch.nn.utils.clip_grad_norm_(self.actor_params, bh.grad_clip)
         metrics["critic_grad_norm"] = torch.nn.utils.clip_grad_norm_(self.critic_params, bh.grad_clip)
         self.optimizers["actor"].step()
