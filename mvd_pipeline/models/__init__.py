@@ -1,7 +1,7 @@
 """World models of the six methods (see methods.py), fusion, objectives and actor-critic."""
 
 from mvd_pipeline.models.agent import Agent, Learner
-from mvd_pipeline.models.config import AgentConfig, BehaviorConfig, WorldModelConfig
+from mvd_pipeline.models.config import AgentConfig, BehaviorConfig, WorldModelConfig, agent_config_from_dict
 from mvd_pipeline.models.fusion import fuse_categorical_experts, fuse_gaussian_experts
 from mvd_pipeline.models.methods import METHODS, build_agent, get_method, method_config
 
@@ -12,6 +12,7 @@ __all__ = [
     "Learner",
     "METHODS",
     "WorldModelConfig",
+    "agent_config_from_dict",
     "build_agent",
     "fuse_categorical_experts",
     "fuse_gaussian_experts",

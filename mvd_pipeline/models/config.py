@@ -104,3 +104,11 @@ def resolved_free_nats(config: WorldModelConfig) -> float:
     if config.free_nats >= 0:
         return config.free_nats
     return 3.0 if config.latent == "gaussian" else 1.0
+
+
+def agent_config_from_dict(data: dict) -> AgentConfig:
+    """Inverse of `dataclasses.asdict(AgentConfig(...))` (e.g. from a checkpoint's JSON)."""
+    data = dict(data)
+    world_model = WorldModelConfig(**data.pop("world_model", {}))
+    behavior = BehaviorConfig(**data.pop("behavior", {}))
+    return AgentConfig(world_model=world_model, behavior=behavior, **data)

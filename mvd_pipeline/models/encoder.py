@@ -19,8 +19,8 @@ def activation(name: str) -> nn.Module:
 
 
 def images_to_float(images: torch.Tensor) -> torch.Tensor:
-    """uint8 [0, 255] -> float [-0.5, 0.5] (Dreamer's centring)."""
-    return images.float().div_(255.0).sub_(0.5)
+    """uint8 [0, 255] -> float [-0.5, 0.5] (Dreamer's centring); never modifies its input."""
+    return images.to(torch.float32) * (1.0 / 255.0) - 0.5
 
 
 class MLP(nn.Sequential):

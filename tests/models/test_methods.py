@@ -143,7 +143,11 @@ def test_checkpoint_state_is_tensors_and_json():
         loaded = load_file(os.path.join(d, "agent.safetensors"))
     description = json.loads(json.dumps(agent.describe()))
     assert description["method"] == "mvdreaming"
-    again = build_agent(description["method"], description["num_views"], description["action_dim"], description["image_size"], tiny_config())
+    from mvd_pipeline.models import agent_config_from_dict
+
+    config = agent_config_from_dict(description["config"])
+    assert config == agent.config
+    again = build_agent(description["method"], description["num_views"], description["action_dim"], description["image_size"], config)
     again.load_state_dict(loaded)
     for name, t in again.state_dict().items():
         torch.testing.assert_close(t, tensors[name])
@@ -158,3 +162,14 @@ def test_config_is_replace_friendly():
     agent = build_agent("dreamer", 1, 2, 16, changed)
     assert agent.world_model.rssm.deter == 16
     assert agent.config.world_model.latent == "gaussian"
+
+
+def test_continuation_head_weights_terminal_starts():
+    config = tiny_config()
+    config = dataclasses.replace(config, world_model=dataclasses.replace(config.world_model, continue_head=True))
+    agent = build_agent("dreamer", 1, 2, 16, config)
+    batch = random_batch(v=1)
+    batch["is_terminal"] = torch.zeros(2, 4, dtype=torch.bool)
+    batch["is_terminal"][:, -1] = True
+    metrics = Learner(agent).update(batch)
+    assert math.isfinite(metrics["continue_loss"])
