@@ -80,7 +80,7 @@ class Cell:
     pretrain_steps: int
     env_steps: int
     recipe_toml: str = field(repr=False)  # flat stage recipe (no extends, no [reproduce])
-    digest: str = ""  # hash of everything that decides the run's result
+    digest: str = ""  # hash of the values the recipe files state: a changed one makes finished runs stale
 
     @property
     def row(self) -> str:
@@ -184,7 +184,9 @@ def resolve_cell(name: str, profile: str) -> Cell:
     text = dump_toml(merged, header=f"Table 1 cell {name}, profile {profile}: the stage recipe, resolved from\n"
                                     f"recipes/table1/{name}.toml (and what it extends) + profiles/{profile}.toml.")
     recipe = _check_stage_recipe(text, name, profile)
-    digest = hashlib.sha256(json.dumps({"recipe": recipe.to_dict(), "reproduce": repro},
+    # What the files state (not the dataclass defaults): a new config field in the code does not make
+    # finished runs stale; a changed value in a cell, table1/base, base or the profile does.
+    digest = hashlib.sha256(json.dumps({"recipe": merged, "reproduce": repro},
                                        sort_keys=True).encode()).hexdigest()[:16]
     return Cell(name=name, task=repro["task"], method=recipe.method, seeds=repro["seeds"],
                 collect_episodes=repro["collect_episodes"], episode_steps=repro["episode_steps"],
