@@ -60,6 +60,7 @@ CACHE_FORMAT = 1
 DEFAULT_IMAGE_SIZE = 64
 MIN_IMAGE_SIZE = 16
 TOLERANCE_S = 1e-4  # lerobot's default timestamp tolerance
+_DECODE_CHUNK = 256  # frames decoded (and resized) at a time
 _COMMIT_FRAMES = 20_000  # a long build commits (fsync + manifest) at least this often: a kill keeps the rest
 _FILES = {  # file name -> dtype
     "images.u8": np.uint8,
@@ -363,7 +364,9 @@ class _EpisodeReader:
 
     # -- frames -------------------------------------------------------------------------------------
 
-    def _video_frames(self, ep: int, view: str, timestamps: np.ndarray) -> np.ndarray:
+    def _video_chunks(self, ep: int, view: str, timestamps: np.ndarray):
+        """(n, H, W, 3) uint8 pieces of one episode's frames, decoded by lerobot (all timestamps of a
+        piece at once), so that a long episode of large frames is never whole in RAM."""
         from lerobot.datasets.video_utils import decode_video_frames
 
         key = image_key(view)
@@ -375,29 +378,29 @@ class _EpisodeReader:
             raise UserError(f"video file {file} of episode {ep} is missing; re-download or re-collect "
                             "the dataset")
         shifted = (float(meta[f"videos/{key}/from_timestamp"]) + timestamps.astype(np.float64)).tolist()
-        try:
-            frames = decode_video_frames(file, shifted, TOLERANCE_S, None, return_uint8=True)
-        except UserError:
-            raise
-        except Exception as e:  # noqa: BLE001 - a truncated/corrupt mp4 fails in many ways
-            raise _corrupt(file, e) from e
-        frames = frames.numpy()  # (L, 3, H, W)
-        if len(frames) != len(timestamps):
-            raise _corrupt(file, ValueError(f"{len(frames)} frames decoded for {len(timestamps)} rows"))
-        return frames.transpose(0, 2, 3, 1)
+        for i in range(0, len(shifted), _DECODE_CHUNK):
+            part = shifted[i:i + _DECODE_CHUNK]
+            try:
+                frames = decode_video_frames(file, part, TOLERANCE_S, None, return_uint8=True)
+            except UserError:
+                raise
+            except Exception as e:  # noqa: BLE001 - a truncated/corrupt mp4 fails in many ways
+                raise _corrupt(file, e) from e
+            if len(frames) != len(part):
+                raise _corrupt(file, ValueError(f"{len(frames)} frames decoded for {len(part)} rows"))
+            yield frames.numpy().transpose(0, 2, 3, 1)  # lerobot gives (n, 3, H, W)
 
-    def _png_frames(self, file: Path, table, view: str) -> np.ndarray:
+    def _png_chunks(self, file: Path, table, view: str):
         import datasets
 
-        decoder = datasets.Image()
-        out = []
-        try:
-            for item in table.column(image_key(view)).to_pylist():
-                image = decoder.decode_example(item)
-                out.append(np.asarray(image.convert("RGB"), dtype=np.uint8))
-        except Exception as e:  # noqa: BLE001 - PIL raises several types for a broken PNG
-            raise _corrupt(file, e) from e
-        return np.stack(out)
+        decoder = datasets.Image()  # the feature lerobot's hf_dataset decodes image columns with
+        column = table.column(image_key(view))
+        for i in range(0, len(table), _DECODE_CHUNK):
+            try:
+                yield np.stack([np.asarray(decoder.decode_example(item).convert("RGB"), dtype=np.uint8)
+                                for item in column.slice(i, _DECODE_CHUNK).to_pylist()])
+            except Exception as e:  # noqa: BLE001 - PIL raises several types for a broken PNG
+                raise _corrupt(file, e) from e
 
     def read(self, ep: int) -> dict:
         """Episode `ep`: images (L, V, 3, S, S) uint8, action (L, A), reward, done, truncated (L,)."""
@@ -410,19 +413,24 @@ class _EpisodeReader:
                             "the dataset is damaged")
         timestamps = table.column("timestamp").to_numpy()
 
-        def one_view(view: str) -> np.ndarray:
-            if self.source.stored_as(view) == "video":
-                frames = self._video_frames(ep, view, timestamps)
-            else:
-                frames = self._png_frames(file, table, view)
-            if frames.shape[1:3] != self.source.source_shapes[view] and \
-                    frames.shape[1:3] != self.source.source_shapes[view][::-1]:
-                raise UserError(f"camera {view} of episode {ep} decodes to {frames.shape[1]}x{frames.shape[2]}, "
-                                f"meta/info.json says {self.source.source_shapes[view]}; the dataset is damaged")
-            return _to_square(frames, self.size).transpose(0, 3, 1, 2)  # (L, 3, S, S)
+        images = np.empty((length, len(self.source.views), 3, self.size, self.size), np.uint8)
 
-        per_view = list(self._decode_pool.map(one_view, self.source.views))
-        images = np.stack(per_view, axis=1)  # (L, V, 3, S, S)
+        def one_view(j: int, view: str) -> None:
+            if self.source.stored_as(view) == "video":
+                chunks = self._video_chunks(ep, view, timestamps)
+            else:
+                chunks = self._png_chunks(file, table, view)
+            done = 0
+            for frames in chunks:
+                if frames.shape[1:3] != self.source.source_shapes[view]:
+                    raise UserError(f"camera {view} of episode {ep} decodes to {frames.shape[1]}x"
+                                    f"{frames.shape[2]}, meta/info.json says {self.source.source_shapes[view]}; "
+                                    "the dataset is damaged")
+                n = len(frames)
+                images[done:done + n, j] = _to_square(frames, self.size).transpose(0, 3, 1, 2)
+                done += n
+
+        list(self._decode_pool.map(one_view, range(len(self.source.views)), self.source.views))
 
         def column(name, dtype, width=None):
             if name not in features:
