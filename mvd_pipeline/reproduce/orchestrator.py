@@ -145,6 +145,8 @@ class Orchestrator:
         paths = RunPaths(self.results, cell.name, seed)
         if self.is_done(cell, seed):
             return RunOutcome(cell.name, seed, "skipped")
+        if self.stop.is_set():
+            return RunOutcome(cell.name, seed, "interrupted")
         self._prepare(cell, seed, paths)
         env = self._child_env()
         totals = {"collect": cell.collect_episodes, "pretrain": cell.pretrain_steps, "finetune": cell.env_steps,
@@ -158,6 +160,7 @@ class Orchestrator:
             if stage == "collect":  # an unfinished prefill starts over: it must be exactly its command line
                 shutil.rmtree(paths.data_root, ignore_errors=True)
             report(stage, 0, totals[stage])
+            paths.log(stage).parent.mkdir(parents=True, exist_ok=True)
             start = time.monotonic()
             try:
                 code = self.runner(stage, argv, paths.log(stage), env, self.stop, paths)

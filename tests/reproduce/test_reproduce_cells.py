@@ -1,0 +1,64 @@
+"""Table 1 cell recipes and profiles: one file per cell, stating only task and method."""
+
+import tomllib
+
+import pytest
+
+from mvd_pipeline.config import find_recipe, load_recipe
+from mvd_pipeline.errors import UserError
+from mvd_pipeline.reproduce.cells import (METHODS, PAPER, ROWS, TABLE_DIR, cell_names, load_cells, profiles,
+                                          resolve_cell, select_cells)
+
+
+def test_one_file_per_table1_cell_stating_only_task_and_method():
+    names = cell_names()
+    expected = {f"{t}_{m}" for t in ROWS for m in METHODS if PAPER[t][m] is not None}
+    assert set(names) == expected and len(names) == 22  # Lift (single-view) has the four baselines only
+    for name in names:
+        data = tomllib.loads((TABLE_DIR / f"{name}.toml").read_text())
+        assert data.keys() == {"extends", "method", "reproduce"} and data["extends"] == "table1/base"
+        assert data["reproduce"].keys() == {"task"} and f"{data['reproduce']['task']}_{data['method']}" == name
+
+
+def test_profiles_resolve_every_cell_into_a_stage_recipe(tmp_path):
+    assert {"paper", "smoke"} <= set(profiles())
+    assert find_recipe("table1/base").name == "base.toml"  # names relative to recipes/ work
+    paper, smoke = load_cells("paper"), load_cells("smoke")
+    assert [c.name for c in paper] == [c.name for c in smoke]
+    for p, s in zip(paper, smoke):
+        assert (p.task, p.method) == (s.task, s.method)
+        assert p.seeds == 3 and s.seeds == 1
+        assert p.env_steps == 500_000 and s.env_steps <= 200 and s.pretrain_steps <= 50
+        assert s.episode_steps and s.episode_steps <= 50
+        assert p.digest != s.digest
+        for cell in (p, s):  # the flat recipe is what every stage loads; it has no orchestrator keys
+            path = tmp_path / f"{cell.name}.toml"
+            path.write_text(cell.recipe_toml)
+            recipe = load_recipe(path)
+            assert recipe.method == cell.method and "reproduce" not in tomllib.loads(cell.recipe_toml)
+    big, tiny = load_recipe_text(tmp_path, paper[0]), load_recipe_text(tmp_path, smoke[0])
+    assert big.agent.world_model.deter == 200 and tiny.agent.world_model.deter == 32
+    assert big.agent.world_model.lr == tiny.agent.world_model.lr  # the profile changes sizes, not the method
+
+
+def load_recipe_text(tmp_path, cell):
+    path = tmp_path / "r.toml"
+    path.write_text(cell.recipe_toml)
+    return load_recipe(path)
+
+
+def test_table_order_and_cell_selection():
+    cells = load_cells("smoke", ["pendulum_dual_dreamer,pendulum_dual_mvdreamingv2"])
+    assert [c.name for c in cells] == ["pendulum_dual_mvdreamingv2", "pendulum_dual_dreamer"]  # paper's column order
+    assert select_cells(["lift_single_*"]) == [f"lift_single_{m}" for m in sorted(METHODS[2:])]
+
+
+@pytest.mark.parametrize("call, needle", [
+    (lambda: load_cells("gpu"), "no profile 'gpu'"),
+    (lambda: select_cells(["nothing_*"]), "matches no cell"),
+    (lambda: resolve_cell("pendulum_dual_nomethod", "smoke"), "no Table 1 cell"),
+])
+def test_bad_input_is_one_line(call, needle):
+    with pytest.raises(UserError) as err:
+        call()
+    assert needle in str(err.value) and "\n" not in str(err.value)
