@@ -21,7 +21,8 @@ for DMC, whose episodes end by the time limit).
 
 Windows never cross episodes and are uniform over all valid starts (an episode of length L has
 L - T + 1). Episodes shorter than T are left out with a warning. Sampling is seeded: the same seed,
-cache and arguments give the same batches. A background thread prepares `prefetch` batches ahead;
+cache and arguments give the same batches (with several processes, give each its own seed, e.g.
+seed + rank). A background thread prepares `prefetch` batches ahead;
 each window is a handful of `pread`s from the cache files straight into the batch's (pinned, on CUDA)
 memory, so RAM holds only the batches in flight, whatever the dataset's size; images stay uint8.
 """
@@ -38,6 +39,8 @@ import torch
 
 from mvd_pipeline.data.cache import EpisodeCache
 from mvd_pipeline.errors import UserError
+
+_storage_use_count = getattr(torch._C, "_storage_Use_Count", None)  # private; without it: no recycling
 
 
 class SequenceSampler:
@@ -75,6 +78,7 @@ class SequenceSampler:
         self._queue: queue.Queue | None = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
+        self._pool: list[torch.Tensor] = []  # recycled CPU image buffers (see _image_buffer)
 
     # -- valid starts -------------------------------------------------------------------------------
 
@@ -137,11 +141,30 @@ class SequenceSampler:
     def _empty(self, shape, dtype) -> torch.Tensor:
         return torch.empty(shape, dtype=dtype, pin_memory=self._pin)
 
+    def _image_buffer(self, shape) -> torch.Tensor:
+        """The images tensor of a new batch: a recycled one on CPU when no batch handed out uses it.
+
+        A fresh 25 MB tensor per batch costs more in page faults than the reads that fill it. The
+        pool keeps the buffers; each batch gets a *view* of one, so the buffer's storage counts a
+        user for as long as anything (the batch, a slice of it, a numpy view) still refers to it,
+        and it is refilled only once nothing does. On CUDA, torch's pinned caching allocator already
+        recycles (and waits for in-flight non-blocking copies), so fresh pinned tensors are used.
+        """
+        if self._pin or _storage_use_count is None:
+            return self._empty(shape, torch.uint8)
+        for buffer in self._pool:
+            if _storage_use_count(buffer.untyped_storage()._cdata) <= 2:  # the pool's + this query's
+                return buffer
+        buffer = torch.empty(shape, dtype=torch.uint8)
+        if len(self._pool) < self.prefetch + 4:
+            self._pool.append(buffer)
+        return buffer
+
     def _make_batch(self) -> dict[str, torch.Tensor]:
         cache, b, t = self.cache, self.batch_size, self.seq_len
         a = cache.action_dim
         episodes, offsets, first_rows = self.draw_starts(b)
-        images = self._empty((b, t, *cache.frame_shape), torch.uint8)
+        images = self._image_buffer((b, t, *cache.frame_shape))
         action = self._empty((b, t, a), torch.float32)
         reward = self._empty((b, t), torch.float32)
         done = np.zeros((b, t), np.uint8)
@@ -165,7 +188,7 @@ class SequenceSampler:
         is_first = frame_index == 0
         is_terminal = torch.from_numpy((done == 1) & (truncated == 0))
         batch = {
-            "images": images, "action": action, "reward": reward, "is_first": is_first,
+            "images": images.view(images.shape), "action": action, "reward": reward, "is_first": is_first,
             "is_terminal": is_terminal, "episode_index": torch.from_numpy(episodes.copy()),
             "frame_index": frame_index,
         }

@@ -371,10 +371,16 @@ def test_time_alignment_against_a_hand_made_dataset(handmade_cache):
     sampler = SequenceSampler(handmade_cache, batch_size=32, seq_len=5, seed=3, prefetch=2)
     starts_seen = set()
     with sampler:
-        for _ in range(10):
-            batch = sampler.sample()
+        held = [sampler.sample() for _ in range(10)]  # all held at once: recycled buffers must not
+        slices = [sampler.sample()["images"][:, :2] for _ in range(5)]  # overwrite any of them
+        copies = [x.clone() for x in slices]
+        for _ in range(30):
+            _check_batch(sampler.sample())
+        assert 0 < len(sampler._pool) <= sampler.prefetch + 4  # buffers were recycled, not grown
+        for batch in held:
             _check_batch(batch)
             starts_seen |= {int(f) for f in batch["frame_index"][:, 0]}
+        assert all(torch.equal(x, c) for x, c in zip(slices, copies))
     assert 0 in starts_seen and max(starts_seen) > 5  # windows at and away from episode starts
 
 
