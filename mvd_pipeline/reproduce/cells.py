@@ -210,11 +210,11 @@ def _check_stage_recipe(text: str, name: str, profile: str):
 
 
 def select_cells(patterns: list[str] | None) -> list[str]:
-    """Cell names matching any of the patterns (names or shell globs; commas separate too)."""
+    """Cell names matching any of the patterns (names or shell globs; commas or spaces separate too)."""
     names = cell_names()
     if not patterns:
         return names
-    wanted = [p.strip() for item in patterns for p in item.split(",") if p.strip()]
+    wanted = [p for item in patterns for p in item.replace(",", " ").split()]
     chosen = []
     for pattern in wanted:
         hits = [n for n in names if fnmatch.fnmatchcase(n, pattern)]
