@@ -11,7 +11,7 @@ export TOKENIZERS_PARALLELISM := false
 DEMO_ROOT ?= datasets
 DEMO_REPO ?= local/demo_pendulum_dual
 
-.PHONY: install test demo collect bench clean help
+.PHONY: install test demo collect bench bench-learn clean help
 
 help:
 	@echo "make demo    - set up, then collect -> pretrain -> finetune -> eval on a small two-camera default"
@@ -59,6 +59,10 @@ bench: $(STAMP)
 	$(PY) bench/bench_sampler.py
 	$(PY) bench/bench_pretrain.py
 	$(PY) bench/bench_update.py
+
+# Learning check (not a test): mvdreamingv2 vs random on pendulum_dual and reacher_blind, ~20 min on 2 cores.
+bench-learn: $(STAMP)
+	$(PY) bench/bench_learn.py --minutes 9
 
 clean:
 	rm -rf $(VENV) .pytest_cache bench/out

@@ -59,6 +59,7 @@ class FinetuneConfig:
     eval_every: int = 10_000  # environment steps between evaluation episodes
     eval_episodes: int = 5
     checkpoint_every: int = 10_000  # environment steps between checkpoints (taken at episode ends)
+    max_minutes: float = 0.0  # > 0: also stop at the first episode end after this wall-clock time
     episode_steps: int = 0  # 0 = the task's own episode length
 
 

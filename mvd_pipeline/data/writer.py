@@ -310,7 +310,12 @@ def _die_with_parent() -> None:
 
 
 def _quiet_encoders() -> None:
-    """SVT-AV1, FFmpeg and datasets print banners for every episode; keep errors only."""
+    """SVT-AV1, FFmpeg and datasets print banners for every episode (FFmpeg's muxer straight to
+    file descriptor 2, whatever PyAV's log level). The writer reports its failures through its
+    queue, so its own stderr goes to /dev/null and the user's terminal keeps only the progress bar."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, 2)
+    os.close(devnull)
     os.environ.setdefault("SVT_LOG", "1")
     os.environ.setdefault("HF_DATASETS_DISABLE_PROGRESS_BARS", "1")  # per-episode "Map" bars
     import warnings

@@ -171,7 +171,8 @@ def finetune(task: str, out: Path, recipe: Recipe, dataset: Path, from_run: Path
                                                   "env_steps_per_s": counters["env_steps"] / (time.perf_counter() - start)})
                 info = {"return": episode.episode_return, **_progress_info(metrics)}
                 bar.update(counters["env_steps"], info, updates=counters["updates"])
-                done = counters["env_steps"] >= ft.env_steps
+                out_of_time = ft.max_minutes > 0 and time.perf_counter() - start > 60 * ft.max_minutes
+                done = counters["env_steps"] >= ft.env_steps or out_of_time
                 if counters["env_steps"] >= next_eval or done:
                     returns, _ = evaluate_agent(agent, task, views, ft.eval_episodes, episode_steps=episode_steps,
                                                 seed=10_000_000 + counters["env_steps"])
