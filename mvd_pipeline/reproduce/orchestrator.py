@@ -237,8 +237,11 @@ class Orchestrator:
                         stage = watcher["stage"]
                         folder = {"pretrain": paths.pretrain, "finetune": paths.finetune}.get(stage)
                         step = _last_step(folder / "metrics.jsonl") if folder else None
-                        if step is not None:
-                            bar.update(task, completed=min(step, watcher["total"] or step))
+                        if step is not None and not stop_watch.is_set():
+                            try:
+                                bar.update(task, completed=min(step, watcher["total"] or step))
+                            except KeyError:  # the run ended meanwhile and its bar is gone
+                                return
 
                 thread = threading.Thread(target=watch, daemon=True)
                 thread.start()
@@ -251,6 +254,7 @@ class Orchestrator:
                     return RunOutcome(cell.name, seed, "failed", "orchestrator", f"{type(e).__name__}: {e}")
                 finally:
                     stop_watch.set()
+                    thread.join(timeout=5)
                     bar.remove_task(task)
 
             pool = ThreadPoolExecutor(max_workers=max(1, self.jobs), thread_name_prefix="run")
