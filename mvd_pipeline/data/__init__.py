@@ -1,1 +1,2 @@
-"""LeRobot datasets in and out: the writer that collect and finetune share, and (later) the sampler."""
+"""LeRobot datasets in and out: the writer that collect and finetune share, the episode cache and the
+sequence sampler that training reads."""
