@@ -86,6 +86,7 @@ def run_one(spec: dict) -> dict:
         torch.stack([v.detach().float().reshape(()) for v in metrics.values()]).tolist()
         return t1 - t0, t2 - t1
 
+    load_before = os.getloadavg()[0]
     t0 = time.perf_counter()
     timed_update()  # warm-up (and compilation)
     warmup = time.perf_counter() - t0
@@ -93,7 +94,10 @@ def run_one(spec: dict) -> dict:
     wm = min(t[0] for t in times)
     ac = min(t[1] for t in times)
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB -> GiB
-    out = dict(spec, wm=wm, ac=ac, total=wm + ac, warmup=warmup, rss_gb=rss)
+    # The 1-minute load average says how much else ran on the machine meanwhile (this process
+    # alone adds ~#threads); on a shared machine read the times with it.
+    load = max(load_before, os.getloadavg()[0])
+    out = dict(spec, wm=wm, ac=ac, total=wm + ac, warmup=warmup, rss_gb=rss, load=load)
     if device.startswith("cuda"):
         out["gpu_gb"] = torch.cuda.max_memory_allocated() / 2**30
     return out
@@ -134,6 +138,7 @@ def main() -> None:
     parser.add_argument("--all", action="store_true", help="all 48 combinations")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--repeats", type=int, default=2, help="timed updates per combination (best is shown)")
+    parser.add_argument("--max-load", type=float, default=0.0, help="wait (up to 10 min) until the 1-min load average is below this before each combination")
     parser.add_argument("--only", default="", help="comma-separated methods to keep")
     parser.add_argument("--out", default="bench/out/bench_update.json")
     parser.add_argument("--one", default="", help=argparse.SUPPRESS)  # internal: one combination as JSON
@@ -148,13 +153,16 @@ def main() -> None:
         rows = [r for r in rows if r["method"] in keep]
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     results = []
-    header = f"{'method':<13} {'V':>2} {'prec':<5} {'compile':<7} {'total s':>8} {'WM s':>7} {'AC s':>7} {'vs ref':>7} {'RSS GB':>7} {'warmup s':>9}"
+    header = f"{'method':<13} {'V':>2} {'prec':<5} {'compile':<7} {'total s':>8} {'WM s':>7} {'AC s':>7} {'vs ref':>7} {'RSS GB':>7} {'warmup s':>9} {'load':>5}"
     print(f"device={args.device} threads={os.cpu_count()} repeats={args.repeats} quick={args.quick}")
     print(f"reference NM512/dreamerv3-torch (1 view, fp32): {REFERENCE['total']} s = WM {REFERENCE['wm']} + AC {REFERENCE['ac']}, {REFERENCE['rss_gb']} GB")
     print(header)
     print("-" * len(header))
     for spec in rows:
         spec = dict(spec, repeats=1 if args.quick else args.repeats)
+        deadline = time.time() + 600
+        while args.max_load and os.getloadavg()[0] > args.max_load and time.time() < deadline:
+            time.sleep(5)
         proc = subprocess.run([sys.executable, __file__, "--one", json.dumps(spec)], env=env, capture_output=True, text=True)
         line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
         if proc.returncode != 0 or not line:
@@ -164,7 +172,7 @@ def main() -> None:
         results.append(r)
         print(
             f"{r['method']:<13} {r['views']:>2} {'bf16' if r['bf16'] else 'fp32':<5} {'yes' if r['compile'] else 'no':<7} "
-            f"{r['total']:>8.2f} {r['wm']:>7.2f} {r['ac']:>7.2f} {REFERENCE['total'] / r['total']:>6.1f}x {r['rss_gb']:>7.2f} {r['warmup']:>9.1f}",
+            f"{r['total']:>8.2f} {r['wm']:>7.2f} {r['ac']:>7.2f} {REFERENCE['total'] / r['total']:>6.1f}x {r['rss_gb']:>7.2f} {r['warmup']:>9.1f} {r['load']:>5.1f}",
             flush=True,
         )
     out = Path(args.out)
