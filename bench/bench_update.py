@@ -76,6 +76,7 @@ def run_one(spec: dict) -> dict:
 
     def timed_update():
         sync()
+        c0 = time.process_time()
         t0 = time.perf_counter()
         start, metrics = learner.train_world_model(batch)
         sync()
@@ -84,7 +85,7 @@ def run_one(spec: dict) -> dict:
         sync()
         t2 = time.perf_counter()
         torch.stack([v.detach().float().reshape(()) for v in metrics.values()]).tolist()
-        return t1 - t0, t2 - t1
+        return t1 - t0, t2 - t1, time.process_time() - c0
 
     load_before = os.getloadavg()[0]
     t0 = time.perf_counter()
@@ -93,11 +94,14 @@ def run_one(spec: dict) -> dict:
     times = [timed_update() for _ in range(spec["repeats"])]
     wm = min(t[0] for t in times)
     ac = min(t[1] for t in times)
+    # CPU seconds of this process per update / threads: roughly the wall time on an idle machine
+    # (a lower bound-ish when others share the cores; OpenMP spinning makes it an overestimate).
+    cpu = min(t[2] for t in times) / torch.get_num_threads()
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB -> GiB
     # The 1-minute load average says how much else ran on the machine meanwhile (this process
     # alone adds ~#threads); on a shared machine read the times with it.
     load = max(load_before, os.getloadavg()[0])
-    out = dict(spec, wm=wm, ac=ac, total=wm + ac, warmup=warmup, rss_gb=rss, load=load)
+    out = dict(spec, wm=wm, ac=ac, total=wm + ac, cpu=cpu, warmup=warmup, rss_gb=rss, load=load)
     if device.startswith("cuda"):
         out["gpu_gb"] = torch.cuda.max_memory_allocated() / 2**30
     return out
@@ -153,7 +157,7 @@ def main() -> None:
         rows = [r for r in rows if r["method"] in keep]
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     results = []
-    header = f"{'method':<13} {'V':>2} {'prec':<5} {'compile':<7} {'total s':>8} {'WM s':>7} {'AC s':>7} {'vs ref':>7} {'RSS GB':>7} {'warmup s':>9} {'load':>5}"
+    header = f"{'method':<13} {'V':>2} {'prec':<5} {'compile':<7} {'total s':>8} {'WM s':>7} {'AC s':>7} {'vs ref':>7} {'cpu/thr s':>9} {'RSS GB':>7} {'warmup s':>9} {'load':>5}"
     print(f"device={args.device} threads={os.cpu_count()} repeats={args.repeats} quick={args.quick}")
     print(f"reference NM512/dreamerv3-torch (1 view, fp32): {REFERENCE['total']} s = WM {REFERENCE['wm']} + AC {REFERENCE['ac']}, {REFERENCE['rss_gb']} GB")
     print(header)
@@ -172,7 +176,7 @@ def main() -> None:
         results.append(r)
         print(
             f"{r['method']:<13} {r['views']:>2} {'bf16' if r['bf16'] else 'fp32':<5} {'yes' if r['compile'] else 'no':<7} "
-            f"{r['total']:>8.2f} {r['wm']:>7.2f} {r['ac']:>7.2f} {REFERENCE['total'] / r['total']:>6.1f}x {r['rss_gb']:>7.2f} {r['warmup']:>9.1f} {r['load']:>5.1f}",
+            f"{r['total']:>8.2f} {r['wm']:>7.2f} {r['ac']:>7.2f} {REFERENCE['total'] / r['total']:>6.1f}x {r['cpu']:>9.2f} {r['rss_gb']:>7.2f} {r['warmup']:>9.1f} {r['load']:>5.1f}",
             flush=True,
         )
     out = Path(args.out)
