@@ -62,3 +62,13 @@ def test_bad_input_is_one_line(call, needle):
     with pytest.raises(UserError) as err:
         call()
     assert needle in str(err.value) and "\n" not in str(err.value)
+
+
+def test_entry_point_lists_cells_and_rejects_bad_input(capsys):
+    from mvd_pipeline.reproduce.__main__ import main
+
+    assert main(["--profile", "smoke", "--list", "--cells", "lift_*v2", "lift_dreamer"]) == 0
+    listed = capsys.readouterr().out.splitlines()
+    assert len(listed) == 6 and all("task=lift" in line and "env_steps=90" in line for line in listed)
+    assert main(["--profile", "gpu"]) == 2 and "error: no profile 'gpu'" in capsys.readouterr().err
+    assert main(["--profile", "smoke", "--jobs", "0"]) == 2
