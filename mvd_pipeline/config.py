@@ -26,6 +26,9 @@ from mvd_pipeline.errors import UserError
 from mvd_pipeline.models.config import AgentConfig, BehaviorConfig, WorldModelConfig
 
 RECIPE_DIR = Path(__file__).resolve().parents[1] / "recipes"
+# Keys a recipe may carry for other readers: `extends` (the loader), `[reproduce]` (the Table 1
+# orchestrator: task, seeds, collection budget). The training stages ignore them.
+PASSIVE_SECTIONS = ("extends", "reproduce")
 
 
 @dataclass
@@ -108,7 +111,7 @@ def _coerce(value, annotation, where: str):
 def _apply(recipe: Recipe, data: dict, source: str) -> None:
     targets = _section_targets(recipe)
     for key, value in data.items():
-        if key in ("extends",):
+        if key in PASSIVE_SECTIONS:
             continue
         if key == "method":
             recipe.method = _coerce(value, str, "method")

@@ -60,3 +60,24 @@ class MultiViewEnv(Protocol):
     def step(self, action: np.ndarray) -> StepResult: ...
 
     def close(self) -> None: ...
+
+
+class SimulatorEnvBase:
+    """What every simulator-backed env shares: closing its renderer and simulator, once."""
+
+    _env = None
+    _renderer = None
+
+    def close(self) -> None:
+        """Free the GL context and the simulator; safe to call twice."""
+        if self._env is None:
+            return
+        self._renderer.close()
+        self._env.close()
+        self._env = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mvd_pipeline.envs.base import StepResult, TaskSpec
+from mvd_pipeline.envs.base import SimulatorEnvBase, StepResult, TaskSpec
 from mvd_pipeline.envs.rendering import CameraRenderer, blind
 
 # view -> (camera name in the model, half to black out or None)
@@ -85,7 +85,7 @@ _BUILDERS = {
 }
 
 
-class DMCMultiViewEnv:
+class DMCMultiViewEnv(SimulatorEnvBase):
     """A dm_control task that renders several views per agent step (see module docstring)."""
 
     def __init__(self, spec: TaskSpec, *, size: int, action_repeat: int, seed: int, views, episode_steps: int):
@@ -150,19 +150,6 @@ class DMCMultiViewEnv:
             info={"t": self._t},
         )
 
-    def close(self) -> None:
-        """Free the GL context and the simulator; safe to call twice."""
-        if self._env is None:
-            return
-        self._renderer.close()
-        self._env.close()
-        self._env = None
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
 
 def make_dmc_env(spec: TaskSpec, **kwargs) -> DMCMultiViewEnv:

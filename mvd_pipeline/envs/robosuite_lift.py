@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mvd_pipeline.envs.base import StepResult, TaskSpec
+from mvd_pipeline.envs.base import SimulatorEnvBase, StepResult, TaskSpec
 from mvd_pipeline.envs.rendering import CameraRenderer, look_at
 
 # view -> (camera name, position, look-at target, vertical field of view in degrees).
@@ -75,7 +75,7 @@ def _make_lift_class():
     return MVDLift
 
 
-class LiftMultiViewEnv:
+class LiftMultiViewEnv(SimulatorEnvBase):
     def __init__(self, spec: TaskSpec, *, size: int, action_repeat: int, seed: int, views, episode_steps: int):
         import robosuite
         import robosuite.macros as macros
@@ -168,19 +168,6 @@ class LiftMultiViewEnv:
             info={"t": self._t, "success": success},
         )
 
-    def close(self) -> None:
-        """Free the GL context and the simulator; safe to call twice."""
-        if self._env is None:
-            return
-        self._renderer.close()
-        self._env.close()
-        self._env = None
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
 
 def make_lift_env(spec: TaskSpec, **kwargs) -> LiftMultiViewEnv:

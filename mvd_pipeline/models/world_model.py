@@ -97,7 +97,7 @@ class WorldModel(nn.Module):
     # ----- training loss -----
 
     def loss(self, batch: dict, probe_decoder: bool | None = None):
-        """World-model loss on a batch (see README of models). Returns (loss, metrics, h, z) with
+        """World-model loss on a batch (layout in models/__init__.py). Returns (loss, metrics, h, z) with
         metrics a dict of 0-d tensors (no host syncs) and h, z the posterior states (B, T, ...)."""
         c = self.config
         device = next(self.parameters()).device
@@ -165,11 +165,11 @@ class WorldModel(nn.Module):
                 nce_loss = nce_loss + c.overshooting_scale * nce[1:].sum()
             metrics["nce_loss"] = nce_loss
             loss = loss + c.contrastive_scale * nce_loss
-            if c.probe_decoder if probe_decoder is None else probe_decoder:
-                decoder_loss = image_log_loss(self.decoder(feat.detach().reshape(steps, -1)), target, v, pixel_mask)
-                metrics["decoder_loss"] = decoder_loss
-                loss = loss + decoder_loss
-        metrics["model_loss"] = loss
+        metrics["model_loss"] = loss  # the representation loss proper (the probe below is apart)
+        if self.contrastive and (c.probe_decoder if probe_decoder is None else probe_decoder):
+            decoder_loss = image_log_loss(self.decoder(feat.detach().reshape(steps, -1)), target, v, pixel_mask)
+            metrics["decoder_loss"] = decoder_loss
+            loss = loss + decoder_loss  # its gradient reaches only the decoder (detached input)
         return loss, metrics, h, z
 
 

@@ -26,7 +26,6 @@ import torch
 
 from mvd_pipeline.config import Recipe
 from mvd_pipeline.data.collect import dataset_spec_for_env, repo_id_of
-from mvd_pipeline.data.episodes import EpisodeBuffer
 from mvd_pipeline.data.writer import BackgroundDatasetWriter, is_lerobot_dataset
 from mvd_pipeline.envs import get_task_spec, make_env
 from mvd_pipeline.errors import UserError
@@ -143,26 +142,19 @@ def finetune(task: str, out: Path, recipe: Recipe, dataset: Path, from_run: Path
         with BackgroundDatasetWriter(spec) as writer, StepProgress(
                 f"finetune {agent.method}", total=ft.env_steps, start=counters["env_steps"],
                 enabled=show_progress, unit="env step") as bar:
+            def after_step() -> None:
+                nonlocal metrics
+                counters["env_steps"] += 1
+                if counters["env_steps"] % ft.train_every == 0:
+                    for _ in range(ft.updates_per_train):
+                        metrics = learner.update(sampler.sample())
+                        counters["updates"] += 1
+                        _check_finite(metrics, counters["updates"], last)
+                    bar.update(counters["env_steps"], _progress_info(metrics), updates=counters["updates"])
+
             while counters["env_steps"] < ft.env_steps:
-                seed = train.seed + writer.next_episode_index
-                buffer = EpisodeBuffer(seed=seed)
-                policy.reset(seed)
-                observation = env.reset(seed=seed)
-                while True:
-                    action = policy.act(observation)
-                    outcome = env.step(action)
-                    buffer.add(observation, action, outcome)
-                    counters["env_steps"] += 1
-                    if counters["env_steps"] % ft.train_every == 0:
-                        for _ in range(ft.updates_per_train):
-                            metrics = learner.update(sampler.sample())
-                            counters["updates"] += 1
-                            _check_finite(metrics, counters["updates"], last)
-                        bar.update(counters["env_steps"], _progress_info(metrics), updates=counters["updates"])
-                    if outcome.done:
-                        break
-                    observation = outcome
-                episode = buffer.finish()
+                episode = play_episode(env, policy, seed=train.seed + writer.next_episode_index,
+                                       after_step=after_step)
                 writer.submit(episode)
                 cache.append_episode(episode)
                 counters["episodes"] += 1

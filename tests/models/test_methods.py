@@ -173,3 +173,15 @@ def test_continuation_head_weights_terminal_starts():
     batch["is_terminal"][:, -1] = True
     metrics = Learner(agent).update(batch)
     assert math.isfinite(metrics["continue_loss"])
+
+
+def test_view_dropout_mask_is_never_empty_and_respects_missing_cameras():
+    config = tiny_config()
+    config = dataclasses.replace(config, world_model=dataclasses.replace(config.world_model, view_dropout=0.9))
+    wm = build_agent("mvdreamingv2", 3, 2, 16, config).world_model
+    present = torch.rand(64, 5, 3) > 0.5
+    present[..., 2] = True
+    mask = wm.dropout_mask(present, 64, 5, "cpu")
+    assert mask.any(-1).all()
+    assert not (mask & ~present).any()  # never adds a missing camera
+    assert (mask.sum(-1) < present.sum(-1)).any()  # and does drop some

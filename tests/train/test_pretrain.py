@@ -153,3 +153,22 @@ def test_corrupt_data_file_is_one_line(pendulum, tmp_path, mvd):
     result = mvd("pretrain", "--dataset", str(broken), "--out", str(tmp_path / "run"), *SMOKE)
     _one_line(result, "parquet")
     assert not (tmp_path / "run").exists()
+
+
+def test_ctrl_c_writes_a_checkpoint_and_exits_130(pendulum, tmp_path):
+    run = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "mvd_pipeline.cli", "pretrain", "--dataset", str(pendulum),
+                             "--method", "dreamer", "--steps", "100000", "--out", str(run), "--set",
+                             "train.checkpoint_every=1000", "--set", "train.log_every=1", *SMOKE],
+                            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "HF_HUB_OFFLINE": "1"})
+    deadline = time.time() + 180
+    while not (run / "metrics.jsonl").is_file() or len((run / "metrics.jsonl").read_text().splitlines()) < 3:
+        assert proc.poll() is None, proc.communicate()
+        assert time.time() < deadline
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGINT)
+    _, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 130, stderr
+    logged = max(r["step"] for r in _rows(run, "train"))
+    assert load_checkpoint(run).step >= logged >= 3  # written on the way out, not at a periodic step
