@@ -10,7 +10,18 @@ horizon 15, 64x64 images. Reference on these machines: NM512/dreamerv3-torch, 8.
 (single view, fp32; world model 3.4 s + actor-critic 5.3 s; 6.0 GB peak RSS).
 
 Each combination runs in its own process (so peak RSS is its own): 1 warm-up update, then timed
-updates, timing the world-model step and the actor-critic step separately.
+updates, timing the world-model step and the actor-critic step separately. The machine may be
+shared: the `load` column is the 1-minute load average; trust rows with load <= ~2 (this process).
+
+Measured 2026-12-13 on the 2-core AVX-512 CPU box, torch 2.11, quiet run (load 0.7-1.9), best of 2,
+seconds per update (WM + AC), peak RSS:
+    1 view   fp32: dreamer 3.58 (1.79+1.79), dreamerv2 4.34 (1.78+2.56), dreaming 4.18,
+                   dreamingv2 5.24, mvdreaming 4.58, mvdreamingv2 5.41; 2.5-3.6 GB
+    1 view   bf16: dreamer 1.62, dreamerv2 2.16 (1.15+1.01), dreaming 2.09, dreamingv2 2.48,
+                   mvdreaming 2.14, mvdreamingv2 2.69; 2.2-2.9 GB
+    2 views  fp32: dreamerv2 4.66, mvdreaming 6.79, mvdreamingv2 7.75 (4.90+2.85), 5.0 GB
+    2 views  bf16: dreamerv2 2.17, mvdreaming 3.51, mvdreamingv2 4.18 (3.12+1.07), 3.8 GB
+    compile (bf16): dreamerv2 1 view 2.35, mvdreamingv2 2 views 3.86 (no gain over eager bf16)
 """
 
 from __future__ import annotations
