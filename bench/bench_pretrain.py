@@ -13,6 +13,7 @@ Usage: .venv/bin/python bench/bench_pretrain.py [--episodes 8] [--steps 500]
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import subprocess
 import sys
@@ -21,9 +22,24 @@ import time
 from pathlib import Path
 
 RSS_SNIPPET = """
-import resource, subprocess, sys
-subprocess.run(sys.argv[1:], check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL)
-print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)
+import json, sys
+from pathlib import Path
+from mvd_pipeline.config import load_recipe
+from mvd_pipeline.data.cache import EpisodeCache
+from mvd_pipeline.train.pretrain import pretrain
+
+def status():
+    text = open("/proc/self/status").read()
+    return {k: int(text.split(k + ":")[1].split()[0]) / 1024 for k in ("VmHWM", "VmRSS", "RssAnon", "RssFile")}
+
+if __name__ == "__main__":
+    dataset, out, steps = sys.argv[1], Path(sys.argv[2]), int(sys.argv[3])
+    EpisodeCache.load_or_build(dataset, progress=False)
+    build = status()["VmHWM"]
+    recipe = load_recipe("smoke", [f"train.steps={steps}", "train.batch_size=16", "train.seq_len=50",
+                                   f"train.eval_every={steps}", "train.device='cpu'", "recipe.method=mvdreamingv2"])
+    pretrain(dataset, recipe, out, show_progress=False)
+    print(json.dumps({"build_hwm": build, **status()}))
 """
 
 
@@ -59,15 +75,16 @@ def sampler_share(dataset: Path, updates: int = 3) -> dict:
     return {"sample_s": sample_s, "update_s": update_s, "share": sample_s / (sample_s + update_s)}
 
 
-def pretrain_peak_rss_mb(dataset: Path, out: Path, steps: int) -> float:
-    cmd = [sys.executable, "-m", "mvd_pipeline.cli", "pretrain", "--dataset", str(dataset), "--method",
-           "mvdreamingv2", "--recipe", "smoke", "--steps", str(steps), "--out", str(out), "--quiet",
-           "--set", "train.batch_size=16", "--set", "train.seq_len=50", "--set", f"train.eval_every={steps}"]
-    res = subprocess.run([sys.executable, "-c", RSS_SNIPPET, *cmd], capture_output=True, text=True,
-                         env={**os.environ, "HF_HUB_OFFLINE": "1"})
+def pretrain_memory_mb(dataset: Path, out: Path, steps: int) -> dict:
+    """In a fresh process: build the cache, then pretrain; peak RSS (VmHWM) after each, and the
+    resident anonymous / file-backed memory at the end (file pages are the reclaimable page cache)."""
+    script = out.parent / "rss_snippet.py"
+    script.write_text(RSS_SNIPPET)
+    res = subprocess.run([sys.executable, str(script), str(dataset), str(out), str(steps)], capture_output=True,
+                         text=True, env={**os.environ, "HF_HUB_OFFLINE": "1"})
     if res.returncode != 0:
         raise RuntimeError(res.stderr)
-    return int(res.stdout.strip().splitlines()[-1]) / 1024  # ru_maxrss is in KiB on Linux
+    return json.loads(res.stdout.strip().splitlines()[-1])
 
 
 def main() -> None:
@@ -82,16 +99,18 @@ def main() -> None:
         share = sampler_share(small)
         large = _dataset(root, "large", 4 * args.episodes, args.steps)
         frames_small, frames_large = args.episodes * args.steps, 4 * args.episodes * args.steps
-        rss_small = pretrain_peak_rss_mb(small, root / "run-small", args.train_steps)
-        rss_large = pretrain_peak_rss_mb(large, root / "run-large", args.train_steps)
+        mem_small = pretrain_memory_mb(small, root / "run-small", args.train_steps)
+        mem_large = pretrain_memory_mb(large, root / "run-large", args.train_steps)
+    rss_small, rss_large = mem_small["VmHWM"], mem_large["VmHWM"]
     slope = (rss_large - rss_small) / ((frames_large - frames_small) / 1000)
     at_1m = rss_large + max(slope, 0.0) * (1_000_000 - frames_large) / 1000
     print("\nsampler share of one training step (base recipe: deter 200, 32x32, batch 16 x 50, 2 views, CPU)")
     print(f"  sample {share['sample_s'] * 1e3:.1f} ms (prefetch off), update {share['update_s']:.2f} s, "
           f"share {100 * share['share']:.2f}%   (goal < 5%; with prefetch the sample overlaps the update)")
-    print("peak RSS of mvd pretrain (smoke model, batch 16 x 50, 2 views)")
-    print(f"  {frames_small:>7d} frames: {rss_small:7.0f} MB")
-    print(f"  {frames_large:>7d} frames: {rss_large:7.0f} MB")
+    print("peak RSS of pretraining (smoke model, batch 16 x 50, 2 views), a fresh process per dataset")
+    for frames, mem in ((frames_small, mem_small), (frames_large, mem_large)):
+        print(f"  {frames:>7d} frames: cache build peak {mem['build_hwm']:6.0f} MB, training peak {mem['VmHWM']:6.0f} MB; "
+              f"at the end anonymous {mem['RssAnon']:5.0f} MB + file-backed {mem['RssFile']:5.0f} MB")
     print(f"  slope {slope:+.2f} MB per 1k frames -> {at_1m:.0f} MB extrapolated at 1M frames (goal < 4096 MB; "
           f"the cache for 1M two-view frames is {1e6 * 2 * 3 * 64 * 64 / 2**30:.1f} GiB on disk, not in RAM)")
 

@@ -100,6 +100,15 @@ def latest_checkpoint(run_dir: Path) -> Path | None:
     return found[-1] if found else None
 
 
+def resume_point(run_dir: Path, resume: bool) -> Path | None:
+    """The checkpoint a run continues from: never overwrite a run unless --resume says so."""
+    previous = latest_checkpoint(run_dir)
+    if previous is not None and not resume:
+        raise UserError(f"{run_dir} already holds a run (newest checkpoint {previous.name}); pass --resume to "
+                        "continue it or choose another --out")
+    return previous
+
+
 def resolve_checkpoint(path: Path | str) -> Path:
     """A checkpoint folder, or a run folder (its newest checkpoint)."""
     path = Path(path)
@@ -140,12 +149,12 @@ def agent_from_checkpoint(checkpoint: Checkpoint, device: str = "cpu"):
     """Rebuild the agent a checkpoint describes and load its weights."""
     import dataclasses
 
-    from mvd_pipeline.config import Recipe
     from mvd_pipeline.models import build_agent
+    from mvd_pipeline.models.config import agent_config_from_dict
 
     description = checkpoint.agent_description
-    recipe = Recipe.from_dict({"agent": description["config"]})
+    config = dataclasses.replace(agent_config_from_dict(description["config"]), device=str(device))
     agent = build_agent(description["method"], description["num_views"], description["action_dim"],
-                        description["image_size"], dataclasses.replace(recipe.agent, device=str(device)))
+                        description["image_size"], config)
     agent.load_state_dict(checkpoint.model)
     return agent

@@ -34,7 +34,7 @@ from mvd_pipeline.progress import StepProgress, console
 from mvd_pipeline.rollout import play_episode
 from mvd_pipeline.train.agent_policy import AgentPolicy
 from mvd_pipeline.train.checkpoint import (agent_from_checkpoint, latest_checkpoint, load_checkpoint,
-                                           restore_learner, save_checkpoint)
+                                           restore_learner, resume_point, save_checkpoint)
 from mvd_pipeline.train.evaluate import check_task_views, evaluate_agent
 from mvd_pipeline.train.metrics_log import MetricsLog
 from mvd_pipeline.train.pretrain import _check_finite, _progress_info, resolve_device
@@ -56,10 +56,7 @@ def _start(task: str, out: Path, recipe: Recipe, from_run: Path | None, from_scr
     """(learner, views, counters, kind) from a resumed finetune run, a pretrained run, or scratch."""
     from mvd_pipeline.models import Learner, build_agent
 
-    previous = latest_checkpoint(out)
-    if previous is not None and not resume:
-        raise UserError(f"{out} already holds a run (newest checkpoint {previous.name}); pass --resume to "
-                        "continue it or choose another --out")
+    previous = resume_point(out, resume)
     if previous is not None:
         source = load_checkpoint(previous)
         if source.state.get("kind") != "finetune":

@@ -24,7 +24,7 @@ import torch
 from mvd_pipeline.config import Recipe
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.progress import StepProgress, console
-from mvd_pipeline.train.checkpoint import latest_checkpoint, load_checkpoint, restore_learner, save_checkpoint
+from mvd_pipeline.train.checkpoint import load_checkpoint, restore_learner, resume_point, save_checkpoint
 from mvd_pipeline.train.diagnostics import held_out_metrics, reconstruction_figure
 from mvd_pipeline.train.metrics_log import MetricsLog
 
@@ -143,18 +143,15 @@ def pretrain(dataset: str | Path, recipe: Recipe, out: Path, resume: bool = Fals
              show_progress: bool = True) -> PretrainResult:
     from mvd_pipeline.data.cache import EpisodeCache, open_dataset, split_episodes
     from mvd_pipeline.data.sampler import SequenceSampler
-    from mvd_pipeline.models import build_agent, get_method
+    from mvd_pipeline.models import Learner, build_agent, get_method
 
     get_method(recipe.method)  # unknown method: one line before any work
     train = recipe.train
     if train.steps < 1 or train.batch_size < 1 or train.seq_len < 2:
         raise UserError("train.steps and train.batch_size must be >= 1 and train.seq_len >= 2")
     out = Path(out)
-    previous = latest_checkpoint(out)
-    if previous is not None and not resume:
-        raise UserError(f"{out} already holds a run (newest checkpoint {previous.name}); pass --resume to "
-                        "continue it or choose another --out")
-    checkpoint = load_checkpoint(previous) if (resume and previous is not None) else None
+    previous = resume_point(out, resume)
+    checkpoint = load_checkpoint(previous) if previous is not None else None
     if checkpoint is not None and checkpoint.agent_description["method"] != recipe.method:
         raise UserError(f"cannot resume {out}: its checkpoint is a {checkpoint.agent_description['method']} model, "
                         f"not {recipe.method}; pass --method {checkpoint.agent_description['method']} or another --out")
@@ -175,8 +172,6 @@ def pretrain(dataset: str | Path, recipe: Recipe, out: Path, resume: bool = Fals
     if checkpoint is not None and checkpoint.agent_description != agent.describe():
         raise UserError(f"cannot resume {out}: the recipe or dataset gives another model shape than its checkpoint; "
                         "resume with the same --recipe, --set values and dataset views")
-    from mvd_pipeline.models import Learner
-
     learner = Learner(agent)
     learner.gradient_sync = dist.average_gradients
     step = 0
