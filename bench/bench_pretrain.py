@@ -36,6 +36,8 @@ if __name__ == "__main__":
     dataset, out, steps = sys.argv[1], Path(sys.argv[2]), int(sys.argv[3])
     EpisodeCache.load_or_build(dataset, progress=False)
     build = status()["VmHWM"]
+    with open("/proc/self/clear_refs", "w") as f:  # reset the peak: measure training alone
+        f.write("5")
     recipe = load_recipe("smoke", [f"train.steps={steps}", "train.batch_size=16", "train.seq_len=50",
                                    f"train.eval_every={steps}", "train.device='cpu'", "recipe.method=mvdreamingv2"])
     pretrain(dataset, recipe, out, show_progress=False)
@@ -76,8 +78,9 @@ def sampler_share(dataset: Path, updates: int = 3) -> dict:
 
 
 def pretrain_memory_mb(dataset: Path, out: Path, steps: int) -> dict:
-    """In a fresh process: build the cache, then pretrain; peak RSS (VmHWM) after each, and the
-    resident anonymous / file-backed memory at the end (file pages are the reclaimable page cache)."""
+    """In a fresh process: build the cache (its peak), reset the peak (/proc/self/clear_refs), then
+    pretrain (the training peak), and the resident anonymous / file-backed memory at the end (file
+    pages are the reclaimable page cache)."""
     script = out.parent / "rss_snippet.py"
     script.write_text(RSS_SNIPPET)
     res = subprocess.run([sys.executable, str(script), str(dataset), str(out), str(steps)], capture_output=True,
