@@ -175,6 +175,10 @@ def finetune(task: str, out: Path, recipe: Recipe, dataset: Path, from_run: Path
                                            keep=train.keep_checkpoints)
                     next_checkpoint += ft.checkpoint_every * max(
                         1, math.ceil((counters["env_steps"] - next_checkpoint + 1) / ft.checkpoint_every))
+                if out_of_time:
+                    console.print(f"finetune: time limit of {ft.max_minutes:g} min reached at env step "
+                                  f"{counters['env_steps']}")
+                    break
     except KeyboardInterrupt:
         interrupted = True  # finished episodes are in the dataset; the newest checkpoint stays
     finally:

@@ -105,3 +105,15 @@ def test_bad_inputs(pretrained, mvd, tmp_path):
         lines = result.stderr.strip().splitlines()
         assert len(lines) == 1 and needle in lines[0], result.stderr
     assert not (tmp_path / "o").exists() and not (tmp_path / "t").exists()
+
+
+def test_a_time_limit_stops_at_the_first_episode_end(pretrained, tmp_path, mvd):
+    dataset_src, run = pretrained
+    dataset = tmp_path / "t" / "pend"
+    shutil.copytree(dataset_src, dataset)
+    out = tmp_path / "ft"
+    result = mvd("finetune", "--from", str(run), "--task", "pendulum_dual", "--dataset", str(dataset), "--out", str(out),
+                 "--episode-steps", str(STEPS), "--env-steps", "100000", "--set", "finetune.max_minutes=0.0001", *SMOKE)
+    assert result.returncode == 0, result.stderr
+    assert "time limit" in result.stderr
+    assert load_checkpoint(out).state["counters"]["env_steps"] == STEPS
