@@ -67,6 +67,14 @@ class SimulatorEnvBase:
 
     _env = None
     _renderer = None
+    _needs_reset = True
+    spec: TaskSpec
+
+    def _checked_action(self, action) -> np.ndarray:
+        """The action as the simulator takes it: float64, the task's shape, clipped to [-1, 1]."""
+        if self._needs_reset:
+            raise RuntimeError("call reset() before step() (and after an episode ends)")
+        return np.clip(np.asarray(action, dtype=np.float64).reshape(self.spec.action_dim), -1.0, 1.0)
 
     def close(self) -> None:
         """Free the GL context and the simulator; safe to call twice."""

@@ -131,9 +131,7 @@ class DMCMultiViewEnv(SimulatorEnvBase):
         return StepResult(images=self._images(), state=self._state(time_step.observation), info={"t": 0})
 
     def step(self, action) -> StepResult:
-        if self._needs_reset:
-            raise RuntimeError("call reset() before step() (and after an episode ends)")
-        action = np.clip(np.asarray(action, dtype=np.float64).reshape(self.spec.action_dim), -1.0, 1.0)
+        action = self._checked_action(action)
         reward = 0.0
         for _ in range(self.action_repeat):
             time_step = self._env.step(action)
