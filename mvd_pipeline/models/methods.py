@@ -51,6 +51,12 @@ def get_method(name: str) -> Method:
         raise UserError(f"unknown method {name!r}; known methods: {', '.join(METHODS)}") from None
 
 
+def min_views(method: str) -> int:
+    """Cameras a method needs to be trained: multi-view (PoE) methods fuse at least two. A trained
+    model still acts with fewer (the missing-camera study masks views out of the fusion)."""
+    return 2 if get_method(method).view_fusion == "poe" else 1
+
+
 def method_config(method: str, config: AgentConfig | None = None) -> AgentConfig:
     """`config` with the method's row written into its world-model fields."""
     row = get_method(method)

@@ -144,6 +144,7 @@ def pretrain(dataset: str | Path, recipe: Recipe, out: Path, resume: bool = Fals
     from mvd_pipeline.data.cache import EpisodeCache, open_dataset, split_episodes
     from mvd_pipeline.data.sampler import SequenceSampler
     from mvd_pipeline.models import Learner, build_agent, get_method
+    from mvd_pipeline.models.methods import min_views
 
     get_method(recipe.method)  # unknown method: one line before any work
     train = recipe.train
@@ -164,7 +165,7 @@ def pretrain(dataset: str | Path, recipe: Recipe, out: Path, resume: bool = Fals
         views = checkpoint.state["dataset"]["views"]
     cache = EpisodeCache.load_or_build(path, views=views, image_size=64 if checkpoint is None
                                        else checkpoint.agent_description["image_size"],
-                                       progress=show_progress and dist.main)
+                                       progress=show_progress and dist.main, min_views=min_views(recipe.method))
     train_episodes, held_out = split_episodes(cache.num_episodes, train.holdout_fraction, seed=train.seed)
 
     agent_config = dataclasses.replace(recipe.agent, device=str(device))

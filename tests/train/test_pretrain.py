@@ -139,6 +139,8 @@ def test_bad_input_is_one_line_and_writes_nothing(pendulum, tmp_path, mvd):
     base = ["--out", str(run), *SMOKE]
     _one_line(mvd("pretrain", "--dataset", str(pendulum), "--method", "planet", *base), "unknown method")
     _one_line(mvd("pretrain", "--dataset", str(pendulum), "--views", "above,nadir", *base), "nadir")
+    _one_line(mvd("pretrain", "--dataset", str(pendulum), "--method", "mvdreaming", "--views", "above", *base),
+              "needs 2 cameras")
     _one_line(mvd("pretrain", "--dataset", str(pendulum), "--set", "train.seq_len=31", *base), "shorter")
     _one_line(mvd("pretrain", "--dataset", str(tmp_path / "nothing"), *base), "not")
     _one_line(mvd("pretrain", "--dataset", str(pendulum), "--set", "world_model.dter=3", *base), "world_model.dter")
