@@ -26,7 +26,8 @@ import torch
 
 from mvd_pipeline.config import Recipe
 from mvd_pipeline.data.collect import dataset_spec_for_env, repo_id_of
-from mvd_pipeline.data.writer import BackgroundDatasetWriter, is_lerobot_dataset
+from mvd_pipeline.data.features import image_key
+from mvd_pipeline.data.writer import BackgroundDatasetWriter, is_lerobot_dataset, read_info
 from mvd_pipeline.envs import get_task_spec, make_env
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.policies import RandomPolicy
@@ -101,12 +102,10 @@ def finetune(task: str, out: Path, recipe: Recipe, dataset: Path, from_run: Path
     agent = learner.agent
     episode_steps = ft.episode_steps or None
     env = make_env(task, views=views, seed=train.seed, episode_steps=episode_steps)
-    spec = dataset_spec_for_env(task, env, dataset, repo_id_of(dataset), video=True)
-    if is_lerobot_dataset(dataset):  # keep the storage kind of an existing dataset
-        from mvd_pipeline.data.writer import read_info
-
-        stored = {ft_["dtype"] for k, ft_ in read_info(dataset)["features"].items() if k.startswith("observation.images.")}
-        spec = dataset_spec_for_env(task, env, dataset, repo_id_of(dataset), video="video" in stored)
+    # Keep the storage kind (video or PNG images) of an existing dataset; new ones store video.
+    stored = read_info(dataset)["features"] if is_lerobot_dataset(dataset) else {}
+    video = not stored or any(stored.get(image_key(v), {}).get("dtype") == "video" for v in views)
+    spec = dataset_spec_for_env(task, env, dataset, repo_id_of(dataset), video=video)
 
     log = MetricsLog(out)
     eval_returns: list[tuple[int, float]] = []
