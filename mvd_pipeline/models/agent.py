@@ -7,8 +7,8 @@ Acting (finetune / eval), one environment step at a time:
     action = agent.act(state, deterministic=False)                          # (B, A) in [-1, 1]
     pictures = agent.decode(state)                                           # (B, V, 3, H, W) in [0, 1]
 
-Training: `Learner(agent).update(batch) -> dict[str, float]`. The learner owns the three Adam
-optimisers; `Learner.state_dict()` holds only the agent's and the optimisers' own state dicts
+Training: `Learner(agent).update(batch) -> dict[str, float]`. The learner owns the Adam
+optimisers (model; the picture decoder of decoder-free methods; actor; critic); `Learner.state_dict()` holds only the agent's and the optimisers' own state dicts
 (tensors, numbers and lists), so a checkpoint stage can write the tensors with safetensors and the
 rest as JSON.
 """
@@ -149,7 +149,13 @@ class Learner:
         self.agent = agent
         cfg = agent.config
         wm, bh = cfg.world_model, cfg.behavior
-        self.model_params = list(agent.world_model.parameters())
+        world_model = agent.world_model
+        # A decoder-free method's picture decoder trains on detached states: it gets its own optimiser
+        # and clipping, so its (much larger) gradient never rescales the model's.
+        probe = world_model.contrastive
+        self.decoder_params = list(world_model.decoder.parameters()) if probe else []
+        decoder_ids = {id(p) for p in self.decoder_params}
+        self.model_params = [p for p in world_model.parameters() if id(p) not in decoder_ids]
         self.actor_params = list(agent.behavior.actor.parameters())
         self.critic_params = list(agent.behavior.critic.parameters())
         self.optimizers = {
@@ -157,6 +163,8 @@ class Learner:
             "actor": _adam(self.actor_params, bh.actor_lr, bh.eps, bh.weight_decay),
             "critic": _adam(self.critic_params, bh.critic_lr, bh.eps, bh.weight_decay),
         }
+        if probe:
+            self.optimizers["decoder"] = _adam(self.decoder_params, wm.lr, wm.eps, wm.weight_decay)
         if cfg.compile:
             agent.world_model.enable_compile()
         # Called with each optimiser's parameters between backward and clipping; data-parallel
@@ -173,10 +181,15 @@ class Learner:
         opt.zero_grad(set_to_none=True)
         with agent.autocast():
             loss, metrics, h, z = agent.world_model.loss(batch)
-        loss.backward()
-        self._sync(self.model_params)
+        if "decoder" in self.optimizers:
+            self.optimizers["decoder"].zero_grad(set_to_none=True)
+        loss.backward()  # one pass: the decoder's input is detached, so its gradient stays its own
+        self._sync(self.model_params + self.decoder_params)
         metrics["model_grad_norm"] = torch.nn.utils.clip_grad_norm_(self.model_params, wm_cfg.grad_clip)
         opt.step()
+        if "decoder" in self.optimizers and any(p.grad is not None for p in self.decoder_params):
+            metrics["decoder_grad_norm"] = torch.nn.utils.clip_grad_norm_(self.decoder_params, wm_cfg.grad_clip)
+            self.optimizers["decoder"].step()
         # Start states for imagination; with a continuation head, a terminal start gets weight 0.
         cont = None
         if agent.world_model.continue_head is not None and "is_terminal" in batch:
@@ -223,8 +236,11 @@ class Learner:
 
 
 def _adam(params, lr: float, eps: float, weight_decay: float) -> torch.optim.Optimizer:
-    # AdamW's decoupled decay at DreamerV2's 1e-6; the fused kernel (CPU and CUDA) is one pass.
+    """Adam with DreamerV2's weight decay: every step multiplies each weight by (1 - weight_decay).
+    AdamW multiplies by (1 - lr * its decay), so its decay is weight_decay / lr. The fused kernel
+    (CPU and CUDA) is one pass."""
+    decay = weight_decay / lr
     try:
-        return torch.optim.AdamW(params, lr=lr, eps=eps, weight_decay=weight_decay, fused=True)
+        return torch.optim.AdamW(params, lr=lr, eps=eps, weight_decay=decay, fused=True)
     except (RuntimeError, TypeError):
-        return torch.optim.AdamW(params, lr=lr, eps=eps, weight_decay=weight_decay, foreach=True)
+        return torch.optim.AdamW(params, lr=lr, eps=eps, weight_decay=decay, foreach=True)

@@ -32,7 +32,7 @@ class WorldModelConfig:
     mlp_units: int = 400  # reward / continuation heads (DreamerV2: 4 x 400)
     mlp_layers: int = 4
     act: str = "elu"  # DreamerV2 uses ELU; "silu" is the DreamerV3 choice
-    norm: bool = True  # LayerNorm in hidden layers and the GRU (DreamerV2 GRU has it; ours also in MLPs)
+    norm: bool = False  # LayerNorm in the RSSM's layers and the heads (DreamerV2: none; its GRU always has it)
     cnn_norm: bool = False  # channel LayerNorm in the conv stacks (DreamerV2: none; it costs two permutes)
 
     # --- latent distributions ---
@@ -77,7 +77,7 @@ class BehaviorConfig:
     mlp_units: int = 400  # actor and critic: DreamerV2 4 x 400
     mlp_layers: int = 4
     act: str = "elu"
-    norm: bool = True
+    norm: bool = False  # LayerNorm in the actor and critic MLPs (DreamerV2: none)
     actor_min_std: float = 0.1
     actor_init_std: float = 1.0
     actor_entropy: float = 1e-4

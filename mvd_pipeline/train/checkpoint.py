@@ -141,7 +141,8 @@ def restore_learner(learner, checkpoint: Checkpoint) -> None:
     """Load weights, optimiser moments and the torch RNG into a learner built with the same shapes."""
     learner.agent.load_state_dict(checkpoint.model)
     for name, opt in learner.optimizers.items():
-        opt.load_state_dict(_join_optimizer(checkpoint.state["optimizers"][name], checkpoint.training))
+        if name in checkpoint.state["optimizers"]:  # a checkpoint from before the decoder had its own starts it fresh
+            opt.load_state_dict(_join_optimizer(checkpoint.state["optimizers"][name], checkpoint.training))
     torch.set_rng_state(checkpoint.training["rng/torch"])
 
 

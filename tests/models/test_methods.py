@@ -67,11 +67,19 @@ def test_poe_leaves_a_masked_camera_out(method):
     other[:, 1] = 255 - other[:, 1]
     mask = torch.tensor([[True, False], [True, False]])
     first = torch.ones(2, dtype=torch.bool)
+    wm = agent.world_model
+
+    def posterior(images, mask):  # the fused posterior's statistics after one filtering step
+        h, z = wm.rssm.initial(2, "cpu")
+        embed = wm.rssm.post_e(wm.encoder(wm.encoder_input(images, mask)).reshape(2, 2, -1))
+        return wm.rssm._obs_step(h, z, torch.zeros(2, 2), torch.zeros(2, 1), embed, mask, sample=False)[2]
+
+    a, b, c = posterior(images, mask), posterior(other, mask), posterior(other, None)
+    torch.testing.assert_close(a, b)
+    assert not torch.allclose(a[0], c[0])
     a = agent.observe(agent.initial_state(2), images, torch.zeros(2, 2), first, mask, sample=False)
     b = agent.observe(agent.initial_state(2), other, torch.zeros(2, 2), first, mask, sample=False)
     torch.testing.assert_close(a, b)
-    c = agent.observe(agent.initial_state(2), other, torch.zeros(2, 2), first, None, sample=False)
-    assert not torch.allclose(a["stoch"], c["stoch"])
     with pytest.raises(UserError):
         agent.observe(agent.initial_state(2), images, torch.zeros(2, 2), first, torch.tensor([[True, False], [False, False]]))
     with pytest.raises(UserError):
