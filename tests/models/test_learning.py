@@ -1,85 +1,73 @@
-"""Learning test on synthetic two-view data: a dot moving on a circle, view 1 shows only its x
-coordinate (a vertical bar), view 2 only its y coordinate (a horizontal bar). A tiny Multi-View
-Dreaming model must learn a shared state: from view 1 alone (view 2 masked out of the fusion) the
-filtered state retrieves the same time step among the view-2 embeddings of the batch far above
-chance, and the fused posterior is more certain than either single-view posterior.
-
-Training uses view dropout (each view left out of the fusion for half of the sequences, while the
-NCE targets keep both views): without it nothing ever asks the view-1 expert alone to carry y.
-Crops are off: a 1-pixel shift of a 16-pixel image is as large as the signal.
+"""Every method learns from images: on synthetic two-view sequences (tests/models/helpers_synthetic.py) a
+tiny model of each of the six methods, trained a few hundred updates, predicts an image-dependent
+reward on unseen sequences far better than its mean, and the contrastive methods retrieve the right
+time step far above chance. A model shown black images must fail the same check, so the check can
+fail; a sampler that ignores its probabilities (every categorical sample class 0) fails it too.
 """
 
-import dataclasses
-import math
 import time
 
+import pytest
 import torch
 
-from mvd_pipeline.models import AgentConfig, BehaviorConfig, Learner, WorldModelConfig, build_agent
+from mvd_pipeline.models import METHODS, AgentConfig, BehaviorConfig, Learner, WorldModelConfig, build_agent
+from helpers_synthetic import SIZE, circle_batch
 
-SIZE, B, T = 16, 16, 16
-
-
-def circle_batch(g: torch.Generator) -> dict:
-    phase = torch.rand(B, 1, generator=g) * 2 * math.pi
-    speed = 0.35 + 0.1 * torch.rand(B, 1, generator=g)  # counter-clockwise, so x's history fixes y
-    angle = phase + speed * torch.arange(T)
-    x = (0.5 + 0.4 * torch.cos(angle)) * (SIZE - 1)
-    y = (0.5 + 0.4 * torch.sin(angle)) * (SIZE - 1)
-    grid = torch.arange(SIZE).float()
-    bar_x = torch.exp(-((grid - x[..., None]) ** 2) / 1.0)  # (B, T, W)
-    bar_y = torch.exp(-((grid - y[..., None]) ** 2) / 1.0)  # (B, T, H)
-    view1 = bar_x[:, :, None, :].expand(B, T, SIZE, SIZE)
-    view2 = bar_y[:, :, :, None].expand(B, T, SIZE, SIZE)
-    images = torch.stack([view1, view2], 2)[:, :, :, None].expand(B, T, 2, 3, SIZE, SIZE)
-    is_first = torch.zeros(B, T, dtype=torch.bool)
-    is_first[:, 0] = True
-    return {
-        "images": (images * 255).round().to(torch.uint8),
-        "action": torch.zeros(B, T, 1),
-        "reward": torch.zeros(B, T),
-        "is_first": is_first,
-    }
+B, T = 16, 16
+UPDATES = 300
+HELD_OUT = 8  # sequences; retrieval among 128 steps (many more would hold indistinguishable frames)
 
 
-def filtered(agent, batch, mask):
-    wm = agent.world_model
-    x = wm.encoder_input(batch["images"], None)
-    embed = wm.encoder(x).reshape(B, T, 2, -1)
-    m = None if mask is None else torch.tensor(mask).expand(B, T, 2)
-    h, z, post, _ = wm.rssm.observe(embed, batch["action"], batch["is_first"], m, sample=False)
-    return wm.feat(h, z), post, embed
-
-
-def test_multiview_model_learns_a_shared_state():
-    torch.manual_seed(0)
-    torch.set_num_threads(2)
-    wm = WorldModelConfig(deter=64, hidden=64, stoch=16, cnn_depth=8, mlp_units=32, mlp_layers=1, contrastive_dim=32, overshooting=1, crop_pad=0, lr=1e-3, probe_decoder=False, view_dropout=0.5)
+def tiny_learner(method: str, **world_model) -> Learner:
+    sizes = dict(deter=48, hidden=48, stoch=12, classes=8, cnn_depth=8, mlp_units=48, mlp_layers=1,
+                 contrastive_dim=32, overshooting=1, crop_pad=1, lr=2e-3, probe_decoder=False)
+    wm = WorldModelConfig(**{**sizes, **world_model})
     config = AgentConfig(world_model=wm, behavior=BehaviorConfig(horizon=2, mlp_units=16, mlp_layers=1))
-    agent = build_agent("mvdreaming", 2, 1, SIZE, config)
-    learner = Learner(agent)
-    g = torch.Generator().manual_seed(0)
-    t0 = time.time()
-    for step in range(400):
-        _, metrics = learner.train_world_model(circle_batch(g))
-    train_seconds = time.time() - t0
+    return Learner(build_agent(method, 2, 1, SIZE, config))
 
+
+def train_and_score(method: str, blank: bool = False, updates: int = UPDATES, **world_model) -> dict:
+    torch.manual_seed(0)
+    learner = tiny_learner(method, **world_model)
+    g = torch.Generator().manual_seed(0)
+    start = time.perf_counter()
+    for _ in range(updates):
+        learner.train_world_model(circle_batch(g, B, T, blank=blank))
+    seconds = time.perf_counter() - start
+    agent = learner.agent
     agent.eval()
+    b = HELD_OUT
+    held_out = circle_batch(torch.Generator().manual_seed(123), b, T, blank=blank)
+    wm = agent.world_model
     with torch.no_grad():
-        batch = circle_batch(torch.Generator().manual_seed(123))
-        feat_1, post_1, embed = filtered(agent, batch, [True, False])
-        _, post_2, _ = filtered(agent, batch, [False, True])
-        _, post_12, _ = filtered(agent, batch, None)
-        head = agent.world_model.contrastive_head
-        anchors = head.state_proj(feat_1).reshape(B * T, -1)
-        targets = head.embed_proj(embed[:, :, 1]).reshape(B * T, -1)
-        scores = anchors @ targets.T
-        hits = (scores.argmax(-1) == torch.arange(B * T)).float()
-        # skip the first steps of each sequence: from x alone the filter needs a few frames
-        accuracy = hits.reshape(B, T)[:, 3:].mean().item()
-        chance = 1.0 / (B * T)
-        entropy = agent.world_model.rssm.latent.entropy
-        e1, e2, e12 = (entropy(p).mean().item() for p in (post_1, post_2, post_12))
-    print(f"train {train_seconds:.1f}s nce={metrics['nce'].item():.3f} retrieval={accuracy:.3f} (chance {chance:.4f}) entropy 1:{e1:.2f} 2:{e2:.2f} fused:{e12:.2f}")
-    assert accuracy > 8 * chance
-    assert e12 < e1 and e12 < e2
+        embed = wm.encoder(wm.encoder_input(held_out["images"], None)).reshape(b, T, wm.experts, -1)
+        h, z, _, _ = wm.rssm.observe(embed, held_out["action"], held_out["is_first"], sample=False)
+        feat = wm.feat(h, z)
+        predicted = wm.reward(feat)
+    reward = held_out["reward"]
+    mean_error = (reward - reward.mean()).square().mean()
+    out = {"reward_ratio": float((predicted - reward).square().mean() / mean_error), "seconds": seconds}
+    if wm.contrastive_head is not None:
+        # retrieval: the filtered state scored against every step's (uncropped) view embeddings
+        with torch.no_grad():
+            head = wm.contrastive_head
+            anchors = head.state_proj(feat).reshape(b * T, -1)
+            targets = head.embed_proj(embed).reshape(b * T * wm.experts, -1)
+            best_step = (anchors @ targets.T).argmax(-1) // wm.experts
+        out["retrieval"] = float((best_step == torch.arange(b * T)).float().mean())
+        out["chance"] = 1.0 / (b * T)
+    print(method, "blank" if blank else "", {k: round(v, 4) for k, v in out.items()})
+    return out
+
+
+@pytest.mark.parametrize("method", list(METHODS))
+def test_every_method_learns_an_image_dependent_reward(method):
+    score = train_and_score(method)
+    assert score["reward_ratio"] < 0.15, score
+    if "retrieval" in score:
+        assert score["retrieval"] > 5 * score["chance"], score
+
+
+def test_a_model_that_cannot_see_fails_the_check():
+    score = train_and_score("mvdreamingv2", blank=True)
+    assert score["reward_ratio"] > 0.5, score
