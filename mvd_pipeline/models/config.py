@@ -56,11 +56,18 @@ class WorldModelConfig:
     crop_pad: int = 4  # random-shift crop: pad by this many pixels (replicate), crop back
     overshooting: int = 3  # K of eq. 5: NCE terms for k = 0..K (K = 0: one-step only); our choice
     overshooting_scale: float = 1.0  # weight of each k >= 1 term relative to k = 0
+    # PoE only, which states anchor the k = 0 NCE term (the paper's Fig. 2 reads both ways): "fused"
+    # (the PoE state against every view's crop), "per_view" (each view's own posterior state against
+    # the other views' crops) or "both" (their mean). Overshooting always starts from the fused state.
+    nce_anchor: str = "fused"
     # PoE only: drop each view from the fusion with this probability per training sequence (at least
     # one is kept), while the NCE targets and the decoder still see every present view. Off in the
     # paper (it is silent); on, it trains single-camera filtering for the missing-camera study.
     view_dropout: float = 0.0
     probe_decoder: bool = True  # decoder-free methods: train a detached decoder for pictures
+    # ... on this many sequences of each batch (0: all). It only draws pictures, so a few suffice:
+    # at learn_small 4 of 16 sequences cut its share of an update by three quarters.
+    probe_decoder_sequences: int = 4
 
     # --- optimiser ---
     lr: float = 3e-4

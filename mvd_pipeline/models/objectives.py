@@ -35,12 +35,15 @@ def multiview_info_nce(
     targets: torch.Tensor,
     target_mask: torch.Tensor | None = None,
     anchor_valid: torch.Tensor | None = None,
+    positive_mask: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Multi-positive InfoNCE over projected scores.
 
-    anchors (K, N, P): K predictions (overshooting distances) of the state of each of N = B*T steps;
-    targets (N, V, P): embeddings of every view at each step; target_mask (N, V) drops missing views;
-    anchor_valid (K, N) drops anchors. Positives of anchor (k, i) are targets[i, :].
+    anchors (K, N, P): K predictions (overshooting distances, or views) of the state of each of N = B*T
+    steps; targets (N, V, P): embeddings of every view at each step; target_mask (N, V) drops missing
+    views; anchor_valid (K, N) drops anchors. Positives of anchor (k, i) are targets[i, :], or only the
+    views that positive_mask (K, 1 or N, V) allows (the others at step i are neither positive nor
+    negative).
     Returns (loss per k (K,), top-1 accuracy per k (K,)): accuracy counts an anchor correct when the
     best-scoring candidate among all N*V is one of its positives.
     """
@@ -55,13 +58,16 @@ def multiview_info_nce(
     negative_lse = torch.logsumexp(negatives.flatten(2), dim=-1)  # (K, N)
     positive = scores.diagonal(dim1=1, dim2=2).transpose(1, 2)  # (K, N, V)
     per_positive = torch.logaddexp(positive, negative_lse[..., None]) - positive
-    if target_mask is None:
+    allowed = None if target_mask is None else target_mask[None]
+    if positive_mask is not None:
+        allowed = positive_mask if allowed is None else allowed & positive_mask
+    if allowed is None:
         per_anchor = per_positive.mean(-1)
         best_positive = positive.max(-1).values
     else:
-        weights = target_mask.to(per_positive.dtype)[None]
+        weights = allowed.to(per_positive.dtype).expand_as(per_positive)
         per_anchor = (per_positive * weights).sum(-1) / weights.sum(-1).clamp(min=1.0)
-        best_positive = positive.masked_fill(~target_mask[None], float("-inf")).max(-1).values
+        best_positive = positive.masked_fill(~allowed, float("-inf")).max(-1).values
     best_negative = negatives.flatten(2).max(-1).values
     correct = (best_positive > best_negative).float()
     if anchor_valid is None:
@@ -102,6 +108,19 @@ class ContrastiveHead(nn.Module):
             ok = torch.cat([torch.zeros_like(is_first[:, :k]), crossed == 0], 1)
             valid.append(ok)
         return torch.stack(anchors), torch.stack(valid)
+
+    def per_view_loss(self, view_feat, crop_embed, target_mask=None):
+        """The per-view reading of Fig. 2: each view's own posterior state (B, T, V, F) scored against
+        the OTHER views' crops at its step; negatives are all other steps of every view. Returns
+        (loss, accuracy), 0-d."""
+        b, t, v = crop_embed.shape[:3]
+        anchors = self.state_proj(view_feat).reshape(b * t, v, -1).transpose(0, 1)  # (V, N, P)
+        targets = self.embed_proj(crop_embed).reshape(b * t, v, -1)
+        others = ~torch.eye(v, dtype=torch.bool, device=crop_embed.device)[:, None, :]  # (V, 1, V)
+        mask = None if target_mask is None else target_mask.reshape(b * t, v)
+        valid = None if mask is None else mask.T  # an absent view has no state of its own
+        loss, accuracy = multiview_info_nce(anchors, targets, mask, valid, positive_mask=others)
+        return loss.mean(), accuracy.mean()
 
     def loss(self, feat, crop_embed, action, is_first, target_mask=None):
         """feat (B, T, F); crop_embed (B, T, V, E); target_mask (B, T, V) or None.

@@ -214,6 +214,13 @@ class RSSM(nn.Module):
         prior = self.latent.stats(self.prior_net(hs))
         return hs, zs, post, prior
 
+    def expert_posteriors(self, h, embed) -> Stats:
+        """Every expert's own posterior before fusion, batched over steps: h (B, T, deter), embed
+        (B, T, E, D) -> stats (B, T, E, ...). The posterior depends on h_t and e_t only, so this equals
+        what the filtering loop computed step by step."""
+        raw = self.post_out(self.post_h(h).unsqueeze(2) + self.post_e(embed))
+        return self.latent.stats(raw)
+
     def imagine(self, h, z, actions):
         """Open-loop prior rollout with given actions (B, H, A): h (B, H, deter), z (B, H, stoch)."""
         hs, zs = [], []

@@ -24,6 +24,7 @@ from mvd_pipeline.models.rssm import RSSM
 
 OBJECTIVES = ("reconstruction", "contrastive", "multiview_contrastive")
 FUSIONS = ("stack", "poe")
+NCE_ANCHORS = ("fused", "per_view", "both")
 
 
 class WorldModel(nn.Module):
@@ -34,6 +35,8 @@ class WorldModel(nn.Module):
             raise ValueError(f"unknown objective {c.objective!r}; known: {', '.join(OBJECTIVES)}")
         if c.view_fusion not in FUSIONS:
             raise ValueError(f"unknown view_fusion {c.view_fusion!r}; known: {', '.join(FUSIONS)}")
+        if c.nce_anchor not in NCE_ANCHORS:
+            raise ValueError(f"unknown nce_anchor {c.nce_anchor!r}; known: {', '.join(NCE_ANCHORS)}")
         self.num_views, self.action_dim, self.image_size = num_views, action_dim, image_size
         self.stacked = c.view_fusion == "stack"
         self.experts = 1 if self.stacked else num_views
@@ -159,6 +162,13 @@ class WorldModel(nn.Module):
             metrics["nce"] = nce[0]
             metrics["nce_accuracy"] = accuracy[0]
             nce_loss = nce[0]
+            if c.nce_anchor != "fused" and self.experts > 1:
+                view_feat = self.feat(h.unsqueeze(2).expand(-1, -1, self.experts, -1),
+                                      latent.sample(self.rssm.expert_posteriors(h, embed)))
+                view_nce, view_accuracy = self.contrastive_head.per_view_loss(view_feat, crop_embed, mask)
+                metrics["nce_per_view"] = view_nce
+                metrics["nce_per_view_accuracy"] = view_accuracy
+                nce_loss = view_nce if c.nce_anchor == "per_view" else 0.5 * (nce_loss + view_nce)
             if nce.shape[0] > 1:
                 metrics["nce_overshoot"] = nce[1:].sum()
                 metrics["nce_accuracy_overshoot"] = accuracy[-1]  # at the farthest distance K
@@ -167,7 +177,9 @@ class WorldModel(nn.Module):
             loss = loss + c.contrastive_scale * nce_loss
         metrics["model_loss"] = loss  # the representation loss proper (the probe below is apart)
         if self.contrastive and (c.probe_decoder if probe_decoder is None else probe_decoder):
-            decoder_loss = image_log_loss(self.decoder(feat.detach().reshape(steps, -1)), target, v, pixel_mask)
+            k = t * (min(b, c.probe_decoder_sequences) if c.probe_decoder_sequences > 0 else b)  # leading steps
+            decoder_loss = image_log_loss(self.decoder(feat.detach().reshape(steps, -1)[:k]), target[:k], v,
+                                          None if pixel_mask is None else pixel_mask[:k])
             metrics["decoder_loss"] = decoder_loss
             loss = loss + decoder_loss  # its gradient reaches only the decoder (detached input)
         return loss, metrics, h, z

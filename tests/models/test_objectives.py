@@ -1,3 +1,5 @@
+import math
+
 import torch
 
 from mvd_pipeline.models.objectives import ContrastiveHead, image_log_loss, multiview_info_nce
@@ -113,3 +115,55 @@ def test_image_loss_leaves_missing_views_out():
     mask = torch.tensor([[True, False]] * 4)
     assert image_log_loss(pred, target, 2, mask).item() == 0.0
     assert image_log_loss(pred, target, 2).item() == 0.5 * 3 * 64
+
+
+def test_expert_posteriors_fuse_to_the_filtered_posterior():
+    """The batched per-view posteriors (for the per-view NCE) are the ones the filtering loop fused."""
+    from helpers_models import random_batch, tiny_config
+
+    from mvd_pipeline.models import build_agent
+
+    torch.manual_seed(0)
+    for method in ("mvdreaming", "mvdreamingv2"):
+        wm = build_agent(method, 2, 2, 16, tiny_config()).world_model
+        batch = random_batch(v=2)
+        embed = wm.encoder(wm.encoder_input(batch["images"], None)).reshape(2, 4, 2, -1)
+        h, _, post, _ = wm.rssm.observe(embed, batch["action"], batch["is_first"])
+        experts = wm.rssm.expert_posteriors(h, embed)
+        for fused, ours in zip(post, wm.rssm.latent.fuse(experts, None)):
+            torch.testing.assert_close(fused, ours)
+
+
+def test_per_view_anchor_scores_each_view_against_the_others():
+    """Per-view NCE: view v's state must find view w != v at its step; its own crop does not count."""
+    from mvd_pipeline.models.objectives import ContrastiveHead
+
+    torch.manual_seed(0)
+    head = ContrastiveHead(feat_dim=6, embed_dim=6, action_dim=1, dim=6, overshooting=0)
+    with torch.no_grad():
+        head.state_proj.weight.copy_(torch.eye(6) * 20)
+        head.embed_proj.weight.copy_(torch.eye(6) * 20)
+        head.state_proj.bias.zero_()
+        head.embed_proj.bias.zero_()
+    codes = torch.nn.functional.one_hot(torch.arange(6), 6).float().reshape(1, 3, 2, 6)  # (B, T, V, 6)
+    # each view's state matches the OTHER view's crop at its step: low loss, perfect accuracy
+    swapped = codes.flip(2)
+    loss, accuracy = head.per_view_loss(swapped, codes)
+    assert accuracy == 1.0 and loss < 0.01
+    # each view's state matches only its OWN crop: the other view is the positive, so it fails
+    loss_own, accuracy_own = head.per_view_loss(codes, codes)
+    assert accuracy_own == 0.0 and loss_own > 1.5  # log 5: the positive scores no better than 4 negatives
+
+
+def test_every_nce_anchor_trains(tmp_path):
+    from helpers_models import random_batch, tiny_config
+
+    from mvd_pipeline.models import Learner, build_agent
+
+    for anchor in ("fused", "per_view", "both"):
+        config = tiny_config()
+        config.world_model.nce_anchor = anchor
+        learner = Learner(build_agent("mvdreamingv2", 2, 2, 16, config))
+        metrics = learner.update(random_batch(v=2))
+        assert ("nce_per_view" in metrics) == (anchor != "fused")
+        assert all(math.isfinite(v) for v in metrics.values())
