@@ -193,3 +193,29 @@ def test_view_dropout_mask_is_never_empty_and_respects_missing_cameras():
     assert mask.any(-1).all()
     assert not (mask & ~present).any()  # never adds a missing camera
     assert (mask.sum(-1) < present.sum(-1)).any()  # and does drop some
+
+
+@pytest.mark.parametrize("method", ["dreamingv2", "mvdreaming"])
+def test_detached_decoder_never_rescales_the_model_gradient_when_clipping(method):
+    """The picture decoder has its own optimiser and clipping: with a clip that binds, the model's
+    clipped gradient is the same with and without the decoder, and both norms are logged."""
+    def clipped(probe: bool):
+        torch.manual_seed(3)
+        config = tiny_config()
+        config.world_model.grad_clip = 1e-3  # binds for both parameter sets
+        config.world_model.probe_decoder = probe
+        learner = Learner(build_agent(method, 2, 2, 16, config))
+        torch.manual_seed(7)
+        _, metrics = learner.train_world_model(random_batch(v=2))
+        return {n: p.grad.clone() for n, p in learner.agent.world_model.named_parameters()
+                if p.grad is not None and not n.startswith("decoder.")}, metrics
+
+    with_probe, metrics = clipped(True)
+    without, metrics_without = clipped(False)
+    assert metrics["decoder_grad_norm"] > 1e-3 and metrics["model_grad_norm"] > 1e-3
+    assert "decoder_grad_norm" not in metrics_without
+    assert with_probe.keys() == without.keys()
+    for name, grad in with_probe.items():
+        torch.testing.assert_close(grad, without[name], msg=name)
+    total = torch.cat([g.flatten() for g in with_probe.values()]).norm()
+    torch.testing.assert_close(total, torch.tensor(1e-3), rtol=1e-3, atol=0)
