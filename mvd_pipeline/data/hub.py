@@ -65,9 +65,13 @@ def dataset_card_text(path: Path) -> str:
         lines += ["", "### How it was collected", ""]
         for run in runs:
             lines.append(f"- `{run.get('command', 'mvd collect')}`: {run.get('episodes_added', '?')} episodes, "
-                         f"policy `{run.get('policy', '?')}`, seed {run.get('seed', '?')}, "
+                         f"policy `{run.get('policy', '?')}`{_noise_text(run)}, seed {run.get('seed', '?')}, "
                          f"mvd-pipeline {run.get('version', '?')}")
     return "\n".join(lines)
+
+
+def _noise_text(run: dict) -> str:
+    return f" with action noise {run['noise']:g}" if run.get("noise") else ""
 
 
 def _task_strings(path: Path) -> list[str]:

@@ -128,6 +128,7 @@ class DMCMultiViewEnv(SimulatorEnvBase):
         time_step = self._env.reset()
         self._t = 0
         self._needs_reset = False
+        self._observation = time_step.observation
         return StepResult(images=self._images(), state=self._state(time_step.observation), info={"t": 0})
 
     def step(self, action) -> StepResult:
@@ -139,6 +140,7 @@ class DMCMultiViewEnv(SimulatorEnvBase):
         self._t += 1
         truncated = self._t >= self.episode_steps
         self._needs_reset = truncated
+        self._observation = time_step.observation
         return StepResult(
             images=self._images(),
             state=self._state(time_step.observation),
@@ -148,6 +150,10 @@ class DMCMultiViewEnv(SimulatorEnvBase):
             info={"t": self._t},
         )
 
+    def expert_state(self) -> dict[str, np.ndarray]:
+        """The simulator's named state at the latest step (dm_control's observation dict), for the
+        scripted experts (`envs/experts.py`): privileged, never shown to the agent."""
+        return {k: np.asarray(v, dtype=np.float64).reshape(-1) for k, v in self._observation.items()}
 
 
 def make_dmc_env(spec: TaskSpec, **kwargs) -> DMCMultiViewEnv:

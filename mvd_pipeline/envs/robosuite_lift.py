@@ -145,6 +145,7 @@ class LiftMultiViewEnv(SimulatorEnvBase):
         obs = self._with_own_rng(self._env.reset)
         self._t = 0
         self._needs_reset = False
+        self._obs = obs
         return StepResult(images=self._images(), state=self._state(obs), info={"t": 0, "success": False})
 
     def step(self, action) -> StepResult:
@@ -156,6 +157,7 @@ class LiftMultiViewEnv(SimulatorEnvBase):
         self._t += 1
         truncated = self._t >= self.episode_steps
         self._needs_reset = truncated
+        self._obs = obs
         success = bool(self._env._check_success())
         return StepResult(
             images=self._images(),
@@ -166,6 +168,16 @@ class LiftMultiViewEnv(SimulatorEnvBase):
             info={"t": self._t, "success": success},
         )
 
+    def expert_state(self) -> dict[str, np.ndarray]:
+        """Positions the scripted expert (`envs/experts.py`) needs, from robosuite's latest
+        observation and the eef site's rotation matrix (what the OSC controller rotates): privileged,
+        never shown to the agent. `table_z` is the table top's height."""
+        return {
+            "cube_pos": np.asarray(self._obs["cube_pos"], dtype=np.float64),
+            "eef_pos": np.asarray(self._obs["robot0_eef_pos"], dtype=np.float64),
+            "eef_rot": self._data.site_xmat[self._env.robots[0].eef_site_id["right"]].reshape(3, 3).copy(),
+            "table_z": np.asarray([self._env.table_offset[2]], dtype=np.float64),
+        }
 
 
 def make_lift_env(spec: TaskSpec, **kwargs) -> LiftMultiViewEnv:

@@ -20,7 +20,7 @@ def _one_line_error(result, *needles):
     (["collect", "pendulum_dual", "--episodes", "-3"], ["--episodes"]),
     (["collect", "pendulum_dual", "--views", "above,nadir"], ["nadir", "beside"]),
     (["collect", "pendulum_dual", "--repo-id", "no-slash"], ["USER/NAME"]),
-    (["collect", "pendulum_dual", "--policy", "expert"], ["unknown policy", "random"]),
+    (["collect", "pendulum_dual", "--policy", "expert_typo"], ["unknown policy", "random", "expert"]),
 ])
 def test_bad_collect_arguments(tmp_path, mvd, args, needles):
     result = mvd(*args, "--root", str(tmp_path / "root"), "--episode-steps", "5")
