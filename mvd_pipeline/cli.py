@@ -43,7 +43,10 @@ def collect(
     repo_id: Annotated[Optional[str], typer.Option(help="Dataset id USER/NAME, stored at ROOT/USER/NAME "
                                                    "[default: local/TASK].")] = None,
     root: Annotated[Path, typer.Option(help="Datasets root (LeRobot home layout).")] = Path("datasets"),
-    policy: Annotated[str, typer.Option(help="Behaviour policy.")] = "random",
+    policy: Annotated[str, typer.Option(help="Behaviour policy: random, expert (scripted, from the simulator's "
+                                        "state), or a run/checkpoint folder (its actor, sampling).")] = "random",
+    noise: Annotated[float, typer.Option(help="Gaussian action noise std added to the expert's or the trained "
+                                         "actor's actions (clipped to [-1, 1]).")] = 0.0,
     workers: Annotated[int, typer.Option(help="Collect in this many processes, then merge.")] = 1,
     seed: Annotated[int, typer.Option(help="Episode i is played with seed SEED + i.")] = 0,
     video: Annotated[bool, typer.Option("--video/--no-video", help="Store images as mp4 video or PNG.")] = True,
@@ -58,14 +61,14 @@ def collect(
     from mvd_pipeline.data.hub import append_provenance
 
     cfg = CollectConfig(task=task, episodes=episodes, repo_id=repo_id or f"local/{task}", root=root, policy=policy,
-                        workers=workers, seed=seed, video=video, episode_steps=episode_steps,
+                        noise=noise, workers=workers, seed=seed, video=video, episode_steps=episode_steps,
                         size=size, action_repeat=action_repeat,
                         views=views.split(",") if views else None)
     result = run_collect(cfg, show_progress=not quiet)
     if result.episodes_added:
         append_provenance(result.path, {
-            "command": shlex.join(["mvd", *sys.argv[1:]]), "task": task, "policy": policy, "seed": seed,
-            "episodes_added": result.episodes_added, "version": __version__,
+            "command": shlex.join(["mvd", *sys.argv[1:]]), "task": task, "policy": policy, "noise": noise,
+            "seed": seed, "episodes_added": result.episodes_added, "version": __version__,
             "date": datetime.now(timezone.utc).isoformat(timespec="seconds")})
     typer.echo(f"{result.path}: {result.total_episodes} episodes (+{result.episodes_added}), "
                f"{result.frames} new frames at {result.frames_per_second:.1f} frames/s, "
@@ -193,17 +196,20 @@ def evaluate(
     episode_steps: Annotated[Optional[int], typer.Option(help="Cap on agent steps per episode.")] = None,
     json_out: Annotated[Optional[Path], typer.Option("--json", help="Summary path [default: RUN/eval/<views>.json].")] = None,
     device: Annotated[str, typer.Option(help="cpu or cuda.")] = "cpu",
+    probe: Annotated[bool, typer.Option("--probe/--no-probe", help="Also fit a linear probe of the true state across "
+                                        "the evaluation episodes (probe_r2 in the JSON; needs 2+ episodes).")] = True,
 ):
     """Evaluate a trained agent: mean +- std return, a JSON summary, a video, missing-camera study."""
     from mvd_pipeline.train.evaluate import evaluate as run_eval, write_json_atomic
 
     present = views.split(",") if views else None
-    results = [run_eval(run, task, episodes, present, video, episode_steps=episode_steps, device=device)]
+    results = [run_eval(run, task, episodes, present, video, episode_steps=episode_steps, device=device, probe=probe)]
     if drop_each_view:
         for dropped in results[0].views:
             keep = [v for v in results[0].views if v != dropped]
             if keep:
-                results.append(run_eval(run, task, episodes, keep, None, episode_steps=episode_steps, device=device))
+                results.append(run_eval(run, task, episodes, keep, None, episode_steps=episode_steps, device=device,
+                                        probe=probe))
     run_dir = run if (Path(run) / "checkpoints").is_dir() else Path(results[0].checkpoint).parents[1]
     summary = {"task": task, "results": [r.to_dict() for r in results]}
     name = "all" if present is None else "+".join(present)
@@ -211,9 +217,36 @@ def evaluate(
     for r in results:
         typer.echo(f"{r.method} on {task}, views {','.join(r.present):24s} return {r.mean:8.1f} +- {r.std:6.1f} "
                    f"over {len(r.returns)} episodes")
+        if r.probe_r2:
+            typer.echo("  state probe R^2: " + ", ".join(f"{k} {'n/a' if v is None else f'{v:.3f}'}"
+                                                         for k, v in r.probe_r2.items()))
+    if probe and results[0].probe_r2 is None:
+        typer.echo(f"state probe {results[0].probe_note}")
     if results[0].video:
         typer.echo(f"video {results[0].video}")
     typer.echo(f"summary {path}")
+
+
+@app.command()
+@_one_line_errors
+def probe(
+    run: Annotated[Path, typer.Argument(help="A run folder (its newest checkpoint) or a checkpoint folder.")],
+    dataset: Annotated[str, typer.Option(help="Dataset folder or Hub repo id USER/NAME with observation.state.")],
+    episodes: Annotated[Optional[int], typer.Option(help="Use at most N episodes in all (fit + scored, in the "
+                                                     "split's proportion) [default: every episode].")] = None,
+    json_out: Annotated[Optional[Path], typer.Option("--json", help="JSON path [default: RUN/probe/<dataset>.json].")] = None,
+    plot_out: Annotated[Optional[Path], typer.Option("--plot", help="PNG path [default: RUN/probe/<dataset>.png].")] = None,
+    root: Annotated[Path, typer.Option(help="Datasets root for Hub ids.")] = Path("datasets"),
+    device: Annotated[str, typer.Option(help="cpu or cuda.")] = "cpu",
+    quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
+):
+    """Linear probe of the true state from the model's filtered latent, all cameras and each alone."""
+    from mvd_pipeline.train.probe import probe_run
+
+    report = probe_run(run, dataset, root=root, episodes=episodes, json_out=json_out, plot_out=plot_out,
+                       device=device, show_progress=not quiet)
+    typer.echo(report.table)
+    typer.echo(f"summary {report.json_path}\nfigure {report.plot_path}")
 
 
 @app.command()

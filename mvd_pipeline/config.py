@@ -44,8 +44,10 @@ class TrainConfig:
     checkpoint_every: int = 5_000
     keep_checkpoints: int = 3
     holdout_fraction: float = 0.1  # episodes kept out of training for the evaluation metrics
+    probe_episodes: int = 8  # linear state probe at eval_every: fit on <= N train, score on <= N held-out; 0 = off
     prefetch: int = 2
     seed: int = 0
+    max_minutes: float = 0.0  # > 0: also stop (with held-out metrics and a checkpoint) after this wall-clock time
     device: str = "auto"  # auto | cpu | cuda
     views: str = ""  # comma-separated subset of the dataset's cameras; "" = all
 

@@ -23,7 +23,7 @@ from mvd_pipeline.data.writer import (BackgroundDatasetWriter, DatasetSpec, Data
                                       is_lerobot_dataset, read_info, sidecar)
 from mvd_pipeline.envs import TASK_SIMULATOR, get_task_spec, make_env, resolve_views
 from mvd_pipeline.errors import UserError
-from mvd_pipeline.policies import POLICIES, make_policy
+from mvd_pipeline.policies import check_policy, make_policy
 from mvd_pipeline.progress import EpisodeProgress
 from mvd_pipeline.rollout import play_episode
 
@@ -36,7 +36,8 @@ class CollectConfig:
     episodes: int
     repo_id: str
     root: Path = Path("datasets")
-    policy: str = "random"
+    policy: str = "random"  # random, expert, or a run/checkpoint folder
+    noise: float = 0.0  # Gaussian action noise (std) on the expert's or trained actor's actions
     workers: int = 1
     seed: int = 0
     video: bool = True
@@ -85,9 +86,8 @@ def _validate(cfg: CollectConfig) -> Path:
         raise UserError(f"--episodes must be a positive number of episodes to add, not {cfg.episodes}")
     if not isinstance(cfg.workers, int) or cfg.workers < 1:
         raise UserError(f"--workers must be at least 1, not {cfg.workers}")
-    resolve_views(get_task_spec(cfg.task), cfg.views)
-    if cfg.policy not in POLICIES:
-        raise UserError(f"unknown policy {cfg.policy!r}; known policies: {', '.join(sorted(POLICIES))}")
+    views = resolve_views(get_task_spec(cfg.task), cfg.views)
+    check_policy(cfg.policy, cfg.task, views, cfg.size, cfg.noise)
     return dataset_path(cfg.root, cfg.repo_id)
 
 
@@ -98,7 +98,11 @@ def dataset_spec_for_env(task_name: str, env, path: Path, repo_id: str, video: b
     if abs(fps - round(fps)) > 1e-6:
         raise UserError(f"action repeat {env.action_repeat} gives {fps:.3f} fps; LeRobot needs an "
                         "integer fps, choose another --action-repeat")
-    features = dataset_features(env.views, env.size, env.state_dim, task.action_dim, video)
+    # Per-dimension state names ("arm_angles.0", ...); an existing dataset keeps the ones it has.
+    names = (read_info(path)["features"].get("observation.state", {}).get("names") if is_lerobot_dataset(path)
+             else task.state_names(env.state_dim))
+    features = dataset_features(env.views, env.size, env.state_dim, task.action_dim, video,
+                                state_names=names if isinstance(names, list) and len(names) == env.state_dim else None)
     robot = "panda" if TASK_SIMULATOR[task_name] == "robosuite" else f"dm_control.{task_name.split('_')[0]}"
     return DatasetSpec(path=path, repo_id=repo_id, features=features, fps=int(round(fps)),
                        task=f"{task_name}: {task.description}", robot_type=robot, use_videos=video)
@@ -123,7 +127,7 @@ def _play_into(cfg: CollectConfig, path: Path, repo_id: str, episodes: int,
     """
     env = _make_env(cfg)
     try:
-        policy = make_policy(cfg.policy, env)
+        policy = make_policy(cfg.policy, env, noise=cfg.noise)
         spec = dataset_spec_for_env(cfg.task, env, path, repo_id, cfg.video)
         with BackgroundDatasetWriter(spec) as writer:
             index = writer.next_episode_index if first_index is None else first_index

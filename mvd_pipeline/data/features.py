@@ -26,14 +26,18 @@ def views_of(features: dict) -> list[str]:
 
 
 def dataset_features(views: list[str] | tuple[str, ...], size: int, state_dim: int, action_dim: int,
-                     use_videos: bool) -> dict:
+                     use_videos: bool, state_names: list[str] | None = None) -> dict:
+    """state_names: one name per state dimension ("group.i", `TaskSpec.state_names`), or None."""
+    if state_names is not None and len(state_names) != state_dim:
+        raise ValueError(f"{len(state_names)} state names for a {state_dim}-dim state")
     image_dtype = "video" if use_videos else "image"
     features: dict = {
         image_key(v): {"dtype": image_dtype, "shape": (size, size, 3),
                        "names": ["height", "width", "channels"]}
         for v in views
     }
-    features[STATE] = {"dtype": "float32", "shape": (state_dim,), "names": None}
+    features[STATE] = {"dtype": "float32", "shape": (state_dim,),
+                       "names": None if state_names is None else list(state_names)}
     features[ACTION] = {"dtype": "float32", "shape": (action_dim,), "names": None}
     features[REWARD] = {"dtype": "float32", "shape": (1,), "names": None}
     features[DONE] = {"dtype": "bool", "shape": (1,), "names": None}
@@ -70,3 +74,27 @@ def schema_mismatch(existing: dict, wanted: dict, existing_fps: float, wanted_fp
     if kinds != wanted_kinds:
         return f"images are stored as {'/'.join(sorted(kinds))} on disk, {'/'.join(sorted(wanted_kinds))} requested"
     return None
+
+
+def state_groups_of(feature: dict | None) -> list[tuple[str, int]]:
+    """(group, size) in state order from an `observation.state` feature's names ("group.i", as
+    `dataset_features` writes them); one group "state" when the names are absent or of another kind."""
+    if not feature:
+        return []
+    dim = 1
+    for n in feature.get("shape") or (0,):
+        dim *= int(n)
+    names = feature.get("names")
+    if not isinstance(names, (list, tuple)) or len(names) != dim or not all(isinstance(n, str) for n in names):
+        return [("state", dim)]
+    groups: list[tuple[str, int]] = []
+    for name in names:
+        head, _, tail = name.rpartition(".")
+        group = head if head and tail.isdigit() else name
+        if groups and groups[-1][0] == group:
+            groups[-1] = (group, groups[-1][1] + 1)
+        else:
+            groups.append((group, 1))
+    if len({g for g, _ in groups}) != len(groups):  # a group split in two places: not ours
+        return [("state", dim)]
+    return groups

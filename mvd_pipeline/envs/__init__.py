@@ -39,6 +39,20 @@ MAX_SIZE = 512
 _DMC_DT = 0.02  # reacher.xml and pendulum.xml: <option timestep="0.02">, one physics step per control
 _LIFT_DT = 0.05  # robosuite control_freq=20 Hz (25 physics substeps of 2 ms inside each)
 
+# The state each task records (`StepResult.state`, the dataset's `observation.state`), in order.
+# DMC: the task's observation dict (reacher: position = the two joint angles, to_target = target
+# minus finger (x, y), velocity = joint velocities; pendulum: orientation = (cos, sin) of the pole
+# angle, velocity = angular velocity). Lift: robosuite's `robot0_proprio-state` (43) then
+# `object-state` (10), each the concatenation of its observables in robosuite's order (checked
+# against robosuite 1.5.1): joint_pos/cos/sin/vel (7 each), eef_pos (3), eef_quat (4),
+# eef_quat_site (4), gripper = gripper_qpos (2), gripper_vel = gripper_qvel (2), then cube_pos (3),
+# cube_quat (4), gripper_to_cube = gripper_to_cube_pos (3).
+_REACHER_STATE = (("arm_angles", 2), ("to_target", 2), ("velocity", 2))
+_PENDULUM_STATE = (("orientation", 2), ("velocity", 1))
+_LIFT_STATE = (("joint_pos", 7), ("joint_pos_cos", 7), ("joint_pos_sin", 7), ("joint_vel", 7), ("eef_pos", 3),
+               ("eef_quat", 4), ("eef_quat_site", 4), ("gripper", 2), ("gripper_vel", 2), ("cube_pos", 3),
+               ("cube_quat", 4), ("gripper_to_cube", 3))
+
 TASKS: dict[str, TaskSpec] = {
     spec.name: spec
     for spec in (
@@ -50,6 +64,7 @@ TASKS: dict[str, TaskSpec] = {
             action_repeat=2,
             episode_steps=500,
             sim_dt=_DMC_DT,
+            state_groups=_REACHER_STATE,
             description="DMC reacher-easy; one top-down render per step, view 1 with its right half "
             "black, view 2 with its left half black",
         ),
@@ -61,6 +76,7 @@ TASKS: dict[str, TaskSpec] = {
             action_repeat=2,
             episode_steps=500,
             sim_dt=_DMC_DT,
+            state_groups=_REACHER_STATE,
             description="DMC reacher-easy, the full top-down view (single-view baseline)",
         ),
         TaskSpec(
@@ -71,6 +87,7 @@ TASKS: dict[str, TaskSpec] = {
             action_repeat=2,
             episode_steps=500,
             sim_dt=_DMC_DT,
+            state_groups=_PENDULUM_STATE,
             description="DMC pendulum-swingup seen from directly above the pivot and from directly "
             "beside it, facing the swing plane",
         ),
@@ -82,6 +99,7 @@ TASKS: dict[str, TaskSpec] = {
             action_repeat=2,
             episode_steps=500,
             sim_dt=_DMC_DT,
+            state_groups=_PENDULUM_STATE,
             description="DMC pendulum-swingup, DMC's own default camera (single-view baseline)",
         ),
         TaskSpec(
@@ -92,6 +110,7 @@ TASKS: dict[str, TaskSpec] = {
             action_repeat=1,
             episode_steps=500,
             sim_dt=_LIFT_DT,
+            state_groups=_LIFT_STATE,
             description="robosuite Lift, Panda, OSC pose + gripper, shaped reward; close front and "
             "side cameras on the table",
         ),
@@ -103,6 +122,7 @@ TASKS: dict[str, TaskSpec] = {
             action_repeat=1,
             episode_steps=500,
             sim_dt=_LIFT_DT,
+            state_groups=_LIFT_STATE,
             description="robosuite Lift, front camera only (single-view baseline)",
         ),
     )

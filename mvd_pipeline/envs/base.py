@@ -25,10 +25,24 @@ class TaskSpec:
     episode_steps: int  # default agent steps per episode (after action repeat)
     sim_dt: float  # simulator seconds per physics step (control timestep)
     description: str = ""
+    # The parts of the low-dimensional state, (name, size) in state order, sizes summing to the
+    # state size: the dataset's `observation.state` names ("name.0", ...) and the probe's groups.
+    state_groups: tuple[tuple[str, int], ...] = ()
 
     def fps(self, action_repeat: int | None = None) -> float:
         """Agent steps per simulated second: the dataset's fps."""
         return 1.0 / (self.sim_dt * (action_repeat or self.action_repeat))
+
+    @property
+    def state_dim(self) -> int:
+        return sum(size for _, size in self.state_groups)
+
+    def state_names(self, state_dim: int | None = None) -> list[str] | None:
+        """Per-dimension names "group.i" in state order; None when the groups do not describe a
+        state of `state_dim` floats (or the task states no groups)."""
+        if not self.state_groups or (state_dim is not None and state_dim != self.state_dim):
+            return None
+        return [f"{name}.{i}" for name, size in self.state_groups for i in range(size)]
 
 
 @dataclass

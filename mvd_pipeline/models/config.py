@@ -60,6 +60,7 @@ class WorldModelConfig:
     # (the PoE state against every view's crop), "per_view" (each view's own posterior state against
     # the other views' crops) or "both" (their mean). Overshooting always starts from the fused state.
     nce_anchor: str = "fused"
+    nce_state: str = "sample"  # the scored state: "sample" (h, z) or "mean" (h, E[z]); see world_model.loss
     # PoE only: drop each view from the fusion with this probability per training sequence (at least
     # one is kept), while the NCE targets and the decoder still see every present view. Off in the
     # paper (it is silent); on, it trains single-camera filtering for the missing-camera study.

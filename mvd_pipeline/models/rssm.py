@@ -45,6 +45,9 @@ class GaussianLatent:
     def mode(self, stats: Stats) -> torch.Tensor:
         return stats[0]
 
+    def expectation(self, stats: Stats) -> torch.Tensor:
+        return stats[0]
+
     def entropy(self, stats: Stats) -> torch.Tensor:
         """Differential entropy summed over dims, (...)."""
         return (torch.log(stats[1]) + 0.5 * (1.0 + 1.8378770664093453)).sum(-1)
@@ -100,6 +103,10 @@ class CategoricalLatent:
         probs = stats[0]
         onehot = F.one_hot(probs.argmax(-1), self.classes).to(probs.dtype)
         return (onehot + probs - probs.detach()).flatten(-2)
+
+    def expectation(self, stats: Stats) -> torch.Tensor:
+        """E[one-hot] = the class probabilities, flattened like a sample."""
+        return stats[0].flatten(-2)
 
     def entropy(self, stats: Stats) -> torch.Tensor:
         probs = stats[0]

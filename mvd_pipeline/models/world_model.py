@@ -158,7 +158,12 @@ class WorldModel(nn.Module):
             loss = loss + c.image_loss_scale * image_loss
         else:
             crop_embed = crop_embed.reshape(b, t, self.experts, -1)
-            nce, accuracy = self.contrastive_head.loss(feat, crop_embed, action, is_first, mask)
+            # The scored state: (h, z sample), or (h, E[z]). At initialisation a sample is mostly sampling
+            # noise (near-uniform classes, or std >= min_std), so on frames that differ little (a reacher
+            # arm resting on its target) the NCE sits at chance for hundreds of updates; the expectation
+            # carries the image signal from the first update.
+            nce_feat = feat if c.nce_state == "sample" else self.feat(h, latent.expectation(post))
+            nce, accuracy = self.contrastive_head.loss(nce_feat, crop_embed, action, is_first, mask)
             metrics["nce"] = nce[0]
             metrics["nce_accuracy"] = accuracy[0]
             nce_loss = nce[0]

@@ -16,7 +16,8 @@ from mvd_pipeline.envs.base import StepResult
 
 class AgentPolicy:
     def __init__(self, agent, views: list[str], deterministic: bool = False, present: list[str] | None = None,
-                 exploration_noise: float = 0.0, record_reconstructions: bool = False):
+                 exploration_noise: float = 0.0, record_reconstructions: bool = False,
+                 record_features: bool = False):
         self.agent = agent
         self.views = list(views)
         self.deterministic = deterministic
@@ -26,6 +27,10 @@ class AgentPolicy:
             [[v in present for v in self.views]], dtype=torch.bool)
         self.record_reconstructions = record_reconstructions
         self.reconstructions: list[np.ndarray] = []  # (V, H, W, 3) uint8 per step, when recording
+        # Opt-in: the filtered features (h, z) of every step of the current episode, (F,) float32 each
+        # (for the linear state probe of `mvd eval`); feature t belongs to observation t.
+        self.record_features = record_features
+        self.features: list[np.ndarray] = []
         self._rng = np.random.default_rng(0)
         self.reset(0)
 
@@ -34,12 +39,16 @@ class AgentPolicy:
         self.prev_action = torch.zeros(1, self.agent.action_dim)
         self.is_first = torch.ones(1, dtype=torch.bool)
         self.reconstructions = []
+        self.features = []
         self._rng = np.random.default_rng([seed, 0xAC7])
 
     def act(self, observation: StepResult) -> np.ndarray:
         images = torch.from_numpy(np.stack([observation.images[v] for v in self.views])).permute(0, 3, 1, 2)
         self.state = self.agent.observe(self.state, images[None], self.prev_action, self.is_first, self.view_mask)
         action = self.agent.act(self.state, deterministic=self.deterministic).cpu()
+        if self.record_features:
+            feat = self.agent.world_model.feat(self.state["deter"], self.state["stoch"])
+            self.features.append(feat[0].float().cpu().numpy())
         if self.record_reconstructions:
             picture = self.agent.decode(self.state)[0]  # (V, 3, H, W) in [0, 1]
             self.reconstructions.append((picture * 255).round().to(torch.uint8).permute(0, 2, 3, 1).cpu().numpy())

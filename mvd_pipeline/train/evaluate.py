@@ -34,6 +34,8 @@ class EvalResult:
     present: list[str]
     returns: list[float] = field(default_factory=list)
     video: str | None = None
+    probe_r2: dict[str, float | None] | None = None  # linear probe of the state, per group (None: not run)
+    probe_note: str | None = None  # how it was computed, or why it was skipped
 
     @property
     def mean(self) -> float:
@@ -97,18 +99,23 @@ def _video_frames(episode, views: list[str], present: list[str], reconstructions
 
 def evaluate_agent(agent, task: str, views: list[str], episodes: int, present: list[str] | None = None,
                    seed: int = EVAL_SEED, episode_steps: int | None = None, video: Path | None = None,
-                   action_repeat: int | None = None) -> tuple[list[float], str | None]:
-    """Deterministic-actor returns over `episodes`; optionally a video of the first episode."""
+                   action_repeat: int | None = None, probe_data: list | None = None) -> tuple[list[float], str | None]:
+    """Deterministic-actor returns over `episodes`; optionally a video of the first episode.
+
+    probe_data: a list that gets (features (L, F), true states (L, S)) of every episode appended (the
+    policy's filtered (h, z) per step and `StepResult.state`), for the linear state probe."""
     check_task_views(task, views)
     present = list(views) if present is None else present
     env = make_env(task, views=views, seed=seed, episode_steps=episode_steps, action_repeat=action_repeat)
     try:
         policy = AgentPolicy(agent, views, deterministic=True, present=present,
-                             record_reconstructions=video is not None)
+                             record_reconstructions=video is not None, record_features=probe_data is not None)
         returns, video_path = [], None
         for i in range(episodes):
             episode = play_episode(env, policy, seed=seed + i)
             returns.append(episode.episode_return)
+            if probe_data is not None:
+                probe_data.append((np.stack(policy.features), np.asarray(episode.state, np.float32)))
             if i == 0 and video is not None:
                 fps = int(round(get_task_spec(task).fps(env.action_repeat)))
                 video_path = str(write_video(Path(video), _video_frames(episode, views, present,
@@ -121,7 +128,9 @@ def evaluate_agent(agent, task: str, views: list[str], episodes: int, present: l
 
 def evaluate(run: Path, task: str, episodes: int = 10, present: list[str] | None = None,
              video: Path | None = None, seed: int = EVAL_SEED, episode_steps: int | None = None,
-             device: str = "cpu") -> EvalResult:
+             device: str = "cpu", probe: bool = True) -> EvalResult:
+    """probe: also fit a linear probe of the true state across the evaluation episodes
+    (`probe_state`); needs 2+ episodes, else skipped with a note."""
     if episodes < 1:
         raise UserError(f"--episodes must be at least 1, not {episodes}")
     checkpoint = load_checkpoint(run)
@@ -135,8 +144,28 @@ def evaluate(run: Path, task: str, episodes: int = 10, present: list[str] | None
     agent = agent_from_checkpoint(checkpoint, device)
     agent.eval()
     action_repeat = checkpoint.state.get("env", {}).get("action_repeat")
+    probe_data: list | None = [] if probe else None
     returns, video_path = evaluate_agent(agent, task, views, episodes, present, seed, episode_steps, video,
-                                         action_repeat)
+                                         action_repeat, probe_data=probe_data)
+    probe_r2, probe_note = probe_state(task, probe_data) if probe else (None, "off (--no-probe)")
     return EvalResult(task=task, checkpoint=str(checkpoint.path), step=checkpoint.step,
                       method=checkpoint.agent_description["method"], views=views,
-                      present=list(present or views), returns=returns, video=video_path)
+                      present=list(present or views), returns=returns, video=video_path,
+                      probe_r2=probe_r2, probe_note=probe_note)
+
+
+def probe_state(task: str, data: list) -> tuple[dict[str, float | None] | None, str]:
+    """R^2 per state group of a ridge probe from the policy's filtered (h, z) to the true state,
+    cross-validated over the evaluation episodes (each predicted by a fit on the others)."""
+    from mvd_pipeline.train.probe import MIN_EPISODES, cross_validated_r2, mean_r2, task_state_groups
+
+    if len(data) < MIN_EPISODES:
+        return None, (f"skipped: the probe needs at least {MIN_EPISODES} evaluation episodes (fit on some, "
+                      f"score on others), not {len(data)}")
+    groups = task_state_groups(task, data[0][1].shape[1])
+    folds = min(len(data), 5)
+    r2 = cross_validated_r2([f for f, _ in data], [s for _, s in data], groups, folds=folds)
+    r2["mean"] = mean_r2(r2)
+    note = (f"ridge from the policy's filtered (h, z) to the state, {folds}-fold cross-validation over "
+            f"{len(data)} episodes (each scored by a fit on the others); R^2 = 1 - SSE/SST per group")
+    return {k: (float(v) if np.isfinite(v) else None) for k, v in r2.items()}, note

@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -27,6 +28,7 @@ from mvd_pipeline.progress import StepProgress, console
 from mvd_pipeline.train.checkpoint import load_checkpoint, restore_learner, resume_point, save_checkpoint
 from mvd_pipeline.train.diagnostics import held_out_metrics, reconstruction_figure
 from mvd_pipeline.train.metrics_log import MetricsLog
+from mvd_pipeline.train.probe import PretrainProbe
 
 
 class NonFiniteLoss(UserError):
@@ -61,6 +63,7 @@ def resolve_device(name: str) -> torch.device:
 class Distributed:
     rank: int = 0
     world: int = 1
+    device: str = "cpu"  # where collective tensors live (NCCL needs CUDA ones)
 
     @property
     def main(self) -> bool:
@@ -94,6 +97,14 @@ class Distributed:
         dist.all_gather_object(gathered, local)
         return gathered
 
+    def any(self, flag: bool) -> bool:
+        """True on every rank when it is True on any (a stop decided by one rank's clock)."""
+        import torch.distributed as dist
+
+        value = torch.tensor([float(flag)], device=self.device)
+        dist.all_reduce(value, op=dist.ReduceOp.MAX)
+        return bool(value.item())
+
     def broadcast_parameters(self, module: torch.nn.Module) -> None:
         if self.world == 1:
             return
@@ -111,7 +122,7 @@ def init_distributed(device: torch.device) -> Distributed:
 
     if not dist.is_initialized():
         dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
-    return Distributed(rank=dist.get_rank(), world=dist.get_world_size())
+    return Distributed(rank=dist.get_rank(), world=dist.get_world_size(), device=str(device))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -190,7 +201,10 @@ def pretrain(dataset: str | Path, recipe: Recipe, out: Path, resume: bool = Fals
                                    device=device, prefetch=0, episodes=held_out or train_episodes)
     extra = {"recipe": recipe.to_dict(), "kind": "pretrain",
              "dataset": {"path": str(path), "views": list(cache.views), "image_size": cache.image_size,
-                         "action_dim": cache.action_dim, "episodes": cache.num_episodes, "frames": cache.num_frames}}
+                         "action_dim": cache.action_dim, "episodes": cache.num_episodes, "frames": cache.num_frames,
+                         "held_out": list(held_out)}}
+    # The linear state probe in the held-out metrics (None: no state in the dataset, nothing held out, or off).
+    probe = PretrainProbe.create(cache, path, train_episodes, held_out, train.probe_episodes) if dist.main else None
     log = MetricsLog(out, enabled=dist.main)
     pictures: list[Path] = []
     last = previous if checkpoint is not None else None
@@ -202,21 +216,33 @@ def pretrain(dataset: str | Path, recipe: Recipe, out: Path, resume: bool = Fals
     try:
         with StepProgress(f"pretrain {recipe.method}", total=train.steps, start=step,
                           enabled=show_progress and dist.main) as bar:
-            while step < train.steps:
+            started = time.perf_counter()
+            out_of_time = False
+            final = step >= train.steps  # a resumed run that already finished trains no more
+            while not final:
                 metrics = _update(learner, sampler.sample(), train.train_behavior)
                 step += 1
                 _check_finite(metrics, step, last)
                 bar.update(step, _progress_info(metrics))
-                if dist.main and (step % train.log_every == 0 or step == train.steps):
+                out_of_time = train.max_minutes > 0 and time.perf_counter() - started > 60 * train.max_minutes
+                if dist.world > 1:  # every rank stops at the same step
+                    out_of_time = dist.any(out_of_time)
+                final = step >= train.steps or out_of_time
+                if dist.main and (step % train.log_every == 0 or final):
                     log.write(step, metrics)
-                if dist.main and (step % train.eval_every == 0 or step == train.steps):
+                if dist.main and (step % train.eval_every == 0 or final):
                     batch = eval_sampler.sample()
-                    log.write(step, held_out_metrics(agent, batch), prefix="eval")
+                    values = held_out_metrics(agent, batch)
+                    if probe is not None:
+                        values.update(probe.metrics(agent))
+                    log.write(step, values, prefix="eval")
                     picture = reconstruction_figure(agent, batch, out / "pictures" / f"step-{step:09d}.png",
                                                     list(cache.views))
                     pictures.append(picture)
-                if dist.main and (step % train.checkpoint_every == 0 or step == train.steps):
+                if dist.main and (step % train.checkpoint_every == 0 or final):
                     last = save_checkpoint(out, step, learner, extra, keep=train.keep_checkpoints)
+            if out_of_time and dist.main:
+                console.print(f"pretrain: time limit of {train.max_minutes:g} min reached at step {step}")
         if dist.world > 1:  # prove the ranks applied the same updates
             checksums = dist.parameter_checksums(agent)
             if dist.main:

@@ -1,0 +1,230 @@
+"""The linear state probe: the ridge can succeed and fail, features follow the view masks, the right
+camera wins, `mvd probe` end to end, pretrain's and eval's probe figures, and bad input."""
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from mvd_pipeline.config import load_recipe
+from mvd_pipeline.errors import UserError
+from mvd_pipeline.models import build_agent
+from mvd_pipeline.train.probe import (cross_validated_r2, episode_features, fit_and_score, format_table,
+                                      r2_by_group, view_subsets)
+
+VIEWS = ["a", "b"]
+
+
+def _agent(method: str, seed: int = 0):
+    torch.manual_seed(seed)
+    return build_agent(method, 2, 1, 64, load_recipe("smoke").agent)
+
+
+def _square_episodes(n: int, length: int, seed: int = 0) -> list[dict]:
+    """View a shows a white square whose x position is the state; view b is noise, no state."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        pos = rng.uniform(0.05, 0.95, length)
+        images = np.zeros((length, 2, 3, 64, 64), np.uint8)
+        for t, p in enumerate(pos):
+            c = int(round(p * 52)) + 6
+            images[t, 0, :, 26:38, c - 6:c + 6] = 255
+        images[:, 1] = rng.integers(0, 256, (length, 3, 64, 64), dtype=np.uint8)
+        out.append({"images": images, "action": rng.uniform(-1, 1, (length, 1)).astype(np.float32),
+                    "state": pos[:, None].astype(np.float32)})
+    return out
+
+
+# ------------------------------------------------------------------------------------------------
+# The ridge and R^2
+
+
+def test_ridge_recovers_a_linear_state_and_fails_on_noise():
+    rng = np.random.default_rng(0)
+    feats = [rng.normal(size=(60, 30)) for _ in range(8)]
+    mix = rng.normal(size=(30, 3))
+    linear = [f @ mix + 0.01 * rng.normal(size=(60, 3)) for f in feats]
+    groups = [("pair", 2), ("one", 1)]
+    r2, ridge = fit_and_score(feats[:6], linear[:6], feats[6:], linear[6:], groups)
+    assert min(r2.values()) > 0.99 and ridge.search  # the strength came from the inner search
+    noise = [rng.normal(size=(60, 3)) for _ in feats]
+    r2, ridge = fit_and_score(feats[:6], noise[:6], feats[6:], noise[6:], groups)
+    assert max(r2.values()) < 0.05  # it can fail: nothing to find, about 0 or below
+    cv = cross_validated_r2(feats, linear, groups, folds=4)
+    assert min(cv.values()) > 0.99
+    with pytest.raises(UserError):
+        cross_validated_r2(feats[:1], linear[:1], groups)
+
+
+def test_r2_by_group_sums_over_the_groups_dimensions():
+    y = np.array([[0.0, 0.0, 1.0], [2.0, 4.0, 1.0]])
+    pred = np.array([[1.0, 0.0, 1.0], [1.0, 4.0, 1.0]])
+    r2 = r2_by_group(y, pred, [("two", 2), ("flat", 1)])
+    assert r2["two"] == pytest.approx(1 - 2.0 / (2.0 + 8.0))  # SSE 2, SST 2 + 8
+    assert np.isnan(r2["flat"])  # no variance to explain
+    table = format_table([{"subset": "all", "r2": r2, "mean": 0.8}], [("two", 2), ("flat", 1)])
+    assert "n/a" in table and "0.800" in table
+
+
+# ------------------------------------------------------------------------------------------------
+# Features and view masks
+
+
+def test_features_match_step_by_step_filtering_with_shifted_actions():
+    agent = _agent("mvdreaming")
+    agent.eval()
+    ep = _square_episodes(1, 7)[0]
+    feats = episode_features(agent, [ep], VIEWS, view_subsets(VIEWS))
+    images = torch.from_numpy(ep["images"])
+    for name, present in view_subsets(VIEWS):
+        mask = None if present == VIEWS else torch.tensor([[v in present for v in VIEWS]])
+        state, prev = agent.initial_state(1), torch.zeros(1, 1)
+        for t in range(7):
+            state = agent.observe(state, images[t][None], prev, torch.tensor([t == 0]), mask, sample=False)
+            prev = torch.from_numpy(ep["action"][t])[None]  # a_{t-1} for the next step
+            want = torch.cat([state["deter"], state["stoch"]], -1)[0].numpy()
+            np.testing.assert_allclose(feats[name][0][t], want, atol=1e-5)
+
+
+def test_a_masked_view_leaves_poe_features_alone_and_is_black_for_stacked_models():
+    ep = _square_episodes(1, 6, seed=1)[0]
+    other = {**ep, "images": ep["images"].copy()}
+    other["images"][:, 1] = 255 - other["images"][:, 1]  # only camera b differs
+    subsets = view_subsets(VIEWS)
+    assert [n for n, _ in subsets] == ["all", "a only", "b only"]
+
+    poe = _agent("mvdreaming")
+    f1, f2 = (episode_features(poe, [e], VIEWS, subsets) for e in (ep, other))
+    np.testing.assert_allclose(f1["a only"][0], f2["a only"][0], atol=1e-6)  # b is out of the fusion
+    assert not np.allclose(f1["all"][0], f2["all"][0], atol=1e-3)
+    assert not np.allclose(f1["b only"][0], f2["b only"][0], atol=1e-3)
+    assert not np.allclose(f1["all"][0], f1["a only"][0], atol=1e-3)
+
+    stacked = _agent("dreamer")
+    black = {**ep, "images": ep["images"].copy()}
+    black["images"][:, 1] = 0
+    masked = episode_features(stacked, [ep], VIEWS, subsets)["a only"][0]
+    np.testing.assert_allclose(masked, episode_features(stacked, [black], VIEWS, subsets[:1])["all"][0], atol=1e-6)
+
+
+@pytest.mark.parametrize("method", ["mvdreaming", "dreamer"])
+def test_the_camera_that_shows_the_state_probes_it_better(method):
+    """Even an untrained model's features hold the square's position when camera a is present."""
+    eps = _square_episodes(8, 40)
+    feats = episode_features(_agent(method), eps, VIEWS, view_subsets(VIEWS))
+    states = [e["state"] for e in eps]
+    r2 = {name: fit_and_score(f[:6], states[:6], f[6:], states[6:], [("pos", 1)])[0]["pos"]
+          for name, f in feats.items()}
+    assert r2["a only"] > 0.6, r2
+    assert r2["b only"] < 0.1, r2
+    assert r2["a only"] > r2["b only"] + 0.5
+
+
+# ------------------------------------------------------------------------------------------------
+# End to end: pretrain's probe, `mvd probe`, `mvd eval`'s probe, bad input
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory) -> tuple[Path, Path]:
+    from mvd_pipeline.data.collect import CollectConfig, collect
+    from mvd_pipeline.train.pretrain import pretrain
+
+    root = tmp_path_factory.mktemp("probe")
+    dataset = collect(CollectConfig(task="pendulum_dual", episodes=4, repo_id="t/pend", root=root, episode_steps=20,
+                                    video=False), show_progress=False).path
+    recipe = load_recipe("smoke", ["train.steps=4", "train.eval_every=2", "train.log_every=2",
+                                   "train.device='cpu'", "train.seq_len=8"])
+    pretrain(dataset, recipe, root / "run", show_progress=False)
+    return dataset, root / "run"
+
+
+def test_collect_names_the_state_dimensions(tiny):
+    from mvd_pipeline.data.writer import read_info
+
+    feature = read_info(tiny[0])["features"]["observation.state"]
+    assert feature["names"] == ["orientation.0", "orientation.1", "velocity.0"]
+
+
+def test_pretrain_logs_the_probe_in_its_held_out_metrics(tiny):
+    rows = [json.loads(line) for line in (tiny[1] / "metrics.jsonl").read_text().splitlines()]
+    evals = [r for r in rows if r["split"] == "eval"]
+    assert [r["step"] for r in evals] == [2, 4]
+    keys = {"probe_r2/orientation", "probe_r2/velocity", "probe_r2/mean", "probe_r2/above/orientation",
+            "probe_r2/beside/velocity", "probe_seconds"}
+    assert keys <= set(evals[-1])
+    assert all(isinstance(evals[-1][k], float) for k in keys)
+
+
+def test_mvd_probe_prints_the_table_and_writes_json_and_png(tiny, mvd, tmp_path):
+    dataset, run = tiny
+    result = mvd("probe", str(run), "--dataset", str(dataset), "--quiet")
+    assert result.returncode == 0, result.stderr
+    lines = result.stdout.splitlines()
+    header = next(i for i, line in enumerate(lines) if line.startswith("view subset"))
+    assert lines[header].split()[2:] == ["orientation", "velocity", "mean"]
+    assert [line.split()[0] for line in lines[header + 1:header + 4]] == ["all", "above", "beside"]
+    summary = json.loads((run / "probe" / "pend.json").read_text())
+    assert [r["subset"] for r in summary["subsets"]] == ["all", "above only", "beside only"]
+    assert summary["groups"] == [{"name": "orientation", "size": 2}, {"name": "velocity", "size": 1}]
+    split = summary["split"]
+    assert "the run's own split" in split["source"] and len(split["score_episodes"]) == 1
+    assert not set(split["fit_episodes"]) & set(split["score_episodes"])
+    png = run / "probe" / "pend.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
+    assert not list((run / "probe").glob(".*tmp*"))  # nothing half-written left behind
+
+    # the CLI's figure equals pretrain's last held-out probe (same checkpoint, split and episodes)
+    last = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()][-1]
+    assert summary["subsets"][0]["r2"]["orientation"] == pytest.approx(last["probe_r2/orientation"], abs=1e-6)
+
+    other = mvd("probe", str(run), "--dataset", str(dataset), "--episodes", "3", "--quiet",
+                "--json", str(tmp_path / "p.json"), "--plot", str(tmp_path / "p.png"))
+    assert other.returncode == 0, other.stderr
+    split = json.loads((tmp_path / "p.json").read_text())["split"]
+    assert len(split["fit_episodes"]) + len(split["score_episodes"]) == 3 and (tmp_path / "p.png").is_file()
+
+
+def test_eval_json_carries_the_probe(tiny):
+    from mvd_pipeline.train.evaluate import evaluate
+
+    result = evaluate(tiny[1], "pendulum_dual", episodes=2, episode_steps=8)
+    assert set(result.probe_r2) == {"orientation", "velocity", "mean"} and "2-fold" in result.probe_note
+    assert set(result.to_dict()["probe_r2"]) == {"orientation", "velocity", "mean"}
+    one = evaluate(tiny[1], "pendulum_dual", episodes=1, episode_steps=4)
+    assert one.probe_r2 is None and "skipped" in one.probe_note
+    off = evaluate(tiny[1], "pendulum_dual", episodes=2, episode_steps=4, probe=False)
+    assert off.probe_r2 is None
+
+
+def test_bad_input_is_one_line_and_writes_nothing(tiny, tmp_path):
+    from typer.testing import CliRunner
+
+    from mvd_pipeline.cli import app
+
+    dataset, run = tiny
+    stateless = tmp_path / "t" / "nostate"
+    shutil.copytree(dataset, stateless)
+    info = json.loads((stateless / "meta" / "info.json").read_text())
+    del info["features"]["observation.state"]
+    (stateless / "meta" / "info.json").write_text(json.dumps(info))
+    cameras = tmp_path / "t" / "cams"
+    shutil.copytree(dataset, cameras)
+    info = json.loads((cameras / "meta" / "info.json").read_text())
+    info["features"]["observation.images.front"] = info["features"].pop("observation.images.beside")
+    (cameras / "meta" / "info.json").write_text(json.dumps(info))
+    out = ["--json", str(tmp_path / "o" / "p.json"), "--plot", str(tmp_path / "o" / "p.png"), "--quiet"]
+    for args, needle in (
+        ([str(tmp_path), "--dataset", str(dataset)], "not an mvd checkpoint"),
+        ([str(run), "--dataset", str(stateless)], "observation.state"),
+        ([str(run), "--dataset", str(cameras)], "no camera 'beside'"),
+        ([str(run), "--dataset", str(dataset), "--episodes", "1"], "at least 2"),
+    ):
+        result = CliRunner().invoke(app, ["probe", *args, *out])  # in-process: the same typer app, faster
+        assert result.exit_code == 2, (args, result.output[-2000:])
+        lines = result.stderr.strip().splitlines()
+        assert len(lines) == 1 and needle in lines[0], result.stderr
+    assert not (tmp_path / "o").exists()
