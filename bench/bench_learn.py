@@ -1,11 +1,24 @@
-"""Learning check (a benchmark, not a test): mvdreamingv2 from scratch against a random policy.
+"""Learning check (a benchmark, not a test): do the agents learn, on 2 CPU cores, within about an hour?
 
-For each task: `mvd finetune --from-scratch` with the small recipe for a wall-clock budget, then
-`mvd eval` of the deterministic actor and of a uniform random policy on the same evaluation seeds.
-Prints both returns and the environment steps reached.
+For each task (default reacher_blind and pendulum_dual):
+  1. collect a mixed dataset: scripted-expert episodes with Gaussian action noise, plus random ones;
+  2. per method (default mvdreamingv2 and the stacked baseline dreamingv2):
+       pretrain  `mvd pretrain` (world model + actor-critic in imagination) for --pretrain-minutes,
+                 then `mvd eval`;
+       finetune  `mvd finetune --from` the pretrained run for --finetune-minutes, then `mvd eval`;
+       scratch   `mvd finetune --from-scratch` for the same total wall-clock, then `mvd eval`;
+     and `mvd probe` (linear probe R^2 of the true state) of the pretrained and finetuned runs;
+  3. random and expert returns on the same evaluation seeds as every agent.
+Prints one table (task x method x stage: return mean +- std, env steps, updates, minutes), the probe
+table and the diagnostics a Dreamer researcher looks at when an agent does not learn (held-out reward
+error against the reward variance, imagined against real reward per step of the same actor, actor
+entropy at the start and the end, KL), checks the goals, and saves curves.png and results.json.
 
-Usage: .venv/bin/python bench/bench_learn.py [--minutes 9] [--tasks pendulum_dual,reacher_blind]
-       [--recipe learn_small] [--device auto]
+Runs go JOBS at a time (default 2), each process with one torch thread: on two cores two one-thread
+runs do 1.7x the work of one two-thread run (measured: 87-97 ms against 78 ms per small update).
+
+Usage: .venv/bin/python bench/bench_learn.py [--pretrain-minutes 6] [--finetune-minutes 3]
+       [--tasks reacher_blind,pendulum_dual] [--methods mvdreamingv2,dreamingv2] [--out bench/out/learn]
 """
 
 from __future__ import annotations
@@ -13,68 +26,303 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
-import tempfile
+import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-RANDOM_SNIPPET = """
+REPO = Path(__file__).resolve().parents[1]
+BASELINE_SNIPPET = """
 import json, sys
-import numpy as np
 from mvd_pipeline.envs import make_env
-from mvd_pipeline.policies import RandomPolicy
+from mvd_pipeline.policies import make_policy
 from mvd_pipeline.rollout import play_episode
 from mvd_pipeline.train.evaluate import EVAL_SEED
-task, episodes = sys.argv[1], int(sys.argv[2])
+task, policy_name, episodes = sys.argv[1], sys.argv[2], int(sys.argv[3])
 env = make_env(task, seed=EVAL_SEED)
-returns = [play_episode(env, RandomPolicy(env), seed=EVAL_SEED + i).episode_return for i in range(episodes)]
+policy = make_policy(policy_name, env)
+returns = [play_episode(env, policy, seed=EVAL_SEED + i).episode_return for i in range(episodes)]
 print(json.dumps(returns))
 """
+GOALS = {  # the issue's goals, after pretrain + finetune
+    "reacher_blind": "beats random by >= 300 and reaches >= half the expert's return",
+    "pendulum_dual": "beats random by >= 100",
+}
 
 
-def _run(cmd: list[str]) -> subprocess.CompletedProcess:
-    result = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "HF_HUB_OFFLINE": "1"},
-                            stdin=subprocess.DEVNULL)
+def run(cmd: list[str], log: Path) -> str:
+    """One stage in its own process with one torch thread; its output goes to `log`."""
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+           "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with open(log, "a") as f:
+        f.write(f"$ {' '.join(cmd)}\n")
+        f.flush()
+        result = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=f, text=True, env=env, stdin=subprocess.DEVNULL,
+                                cwd=REPO)
+        f.write(result.stdout)
     if result.returncode != 0:
-        raise RuntimeError(f"{' '.join(cmd)} failed:\n{result.stderr[-3000:]}")
-    return result
+        raise RuntimeError(f"{' '.join(cmd)} failed (exit {result.returncode}); see {log}")
+    return result.stdout
+
+
+MVD = [sys.executable, "-m", "mvd_pipeline.cli"]
+
+
+def collect_mixed(task: str, dataset: Path, expert: int, random: int, noise: float, logs: Path) -> None:
+    if (dataset / "meta" / "info.json").is_file():
+        return
+    root, repo = dataset.parents[1], f"{dataset.parent.name}/{dataset.name}"
+    run(MVD + ["collect", task, "--policy", "expert", "--noise", str(noise), "--episodes", str(expert),
+               "--root", str(root), "--repo-id", repo, "--quiet"], logs / "collect.log")
+    run(MVD + ["collect", task, "--policy", "random", "--episodes", str(random), "--root", str(root),
+               "--repo-id", repo, "--quiet"], logs / "collect.log")
+
+
+def copy_dataset(source: Path, target: Path) -> None:
+    """A private copy (with its decoded cache) for a run that appends episodes."""
+    if target.exists():
+        return
+    shutil.copytree(source, target)
+    cache = source.parent / f".{source.name}.mvd-cache"
+    if cache.is_dir():
+        shutil.copytree(cache, target.parent / f".{target.name}.mvd-cache")
+
+
+def evaluate(run_dir: Path, task: str, episodes: int, logs: Path) -> dict:
+    path = run_dir / "eval" / "bench.json"
+    run(MVD + ["eval", str(run_dir), "--task", task, "--episodes", str(episodes), "--json", str(path)],
+        logs / "eval.log")
+    return json.loads(path.read_text())["results"][0]
+
+
+def probe(run_dir: Path, dataset: Path, logs: Path) -> dict | None:
+    path = run_dir / "probe" / "bench.json"
+    try:
+        run(MVD + ["probe", str(run_dir), "--dataset", str(dataset), "--json", str(path),
+                   "--plot", str(run_dir / "probe" / "bench.png")], logs / "probe.log")
+    except RuntimeError as e:
+        print(f"probe failed: {e}", flush=True)
+        return None
+    return json.loads(path.read_text())
+
+
+def metrics(run_dir: Path) -> list[dict]:
+    path = run_dir / "metrics.jsonl"
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.is_file() else []
+
+
+def counters(run_dir: Path) -> dict:
+    newest = sorted((run_dir / "checkpoints").glob("step-*"))[-1]
+    state = json.loads((newest / "state.json").read_text())
+    return state.get("counters", {"env_steps": 0, "episodes": 0, "updates": state["step"]})
+
+
+def lane_pretrain_finetune(task, method, args, dataset, out) -> dict:
+    """pretrain -> eval -> finetune -> eval (+ probes), on a private copy of the mixed dataset."""
+    logs = out / "logs"
+    own = out / "datasets" / "bench" / f"{task}-{method}"
+    copy_dataset(dataset, own)
+    pre, ft = out / "pretrain", out / "finetune"
+    started = time.time()
+    common = ["--recipe", args.recipe, "--quiet", "--device", "cpu"]
+    run(MVD + ["pretrain", "--dataset", str(own), "--method", method, "--out", str(pre), *common,
+               "--set", f"train.max_minutes={args.pretrain_minutes}"], logs / "pretrain.log")
+    pre_minutes = (time.time() - started) / 60
+    pre_eval = evaluate(pre, task, args.episodes, logs)
+    started = time.time()
+    run(MVD + ["finetune", "--task", task, "--from", str(pre), "--dataset", str(own), "--out", str(ft), *common,
+               "--set", f"finetune.max_minutes={args.finetune_minutes}"], logs / "finetune.log")
+    ft_minutes = (time.time() - started) / 60
+    ft_eval = evaluate(ft, task, args.episodes, logs)
+    return {
+        "pretrain": {"eval": pre_eval, "minutes": pre_minutes, "counters": {"env_steps": 0, **counters(pre)},
+                     "metrics": metrics(pre), "probe": probe(pre, own, logs)},
+        "finetune": {"eval": ft_eval, "minutes": pre_minutes + ft_minutes, "counters": counters(ft),
+                     "metrics": metrics(ft), "probe": probe(ft, own, logs)},
+    }
+
+
+def lane_scratch(task, method, args, out) -> dict:
+    logs = out / "logs"
+    dataset = out / "datasets" / "bench" / f"{task}-{method}-scratch"
+    started = time.time()
+    run(MVD + ["finetune", "--task", task, "--from-scratch", "--method", method, "--dataset", str(dataset),
+               "--out", str(out / "scratch"), "--recipe", args.recipe, "--quiet", "--device", "cpu",
+               "--set", f"finetune.max_minutes={args.pretrain_minutes + args.finetune_minutes}"],
+        logs / "scratch.log")
+    minutes = (time.time() - started) / 60
+    run_dir = out / "scratch"
+    return {"scratch": {"eval": evaluate(run_dir, task, args.episodes, logs), "minutes": minutes,
+                        "counters": counters(run_dir), "metrics": metrics(run_dir)}}
+
+
+def fmt(mean: float, std: float) -> str:
+    return f"{mean:7.1f} +- {std:5.1f}"
+
+
+def diagnostics(stage: dict, episode_steps: int) -> dict:
+    """What to look at when an agent does not learn, from the run's own metrics."""
+    rows = stage["metrics"]
+    train = [r for r in rows if r["split"] == "train" and "actor_entropy" in r]
+    held = [r for r in rows if r["split"] == "eval" and "reward_mse" in r]
+    out = {}
+    if train:
+        out["actor_entropy_first"], out["actor_entropy_last"] = train[0]["actor_entropy"], train[-1]["actor_entropy"]
+        out["imagined_reward_per_step"] = train[-1]["imagined_reward"]
+        out["kl"] = train[-1].get("kl")
+    if held:
+        out["held_out_reward_mse"] = held[-1]["reward_mse"]
+    out["real_reward_per_step"] = stage["eval"]["mean"] / episode_steps
+    return out
+
+
+def plot(results: dict, baselines: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = list(results)
+    fig, axes = plt.subplots(1, len(tasks), figsize=(6 * len(tasks), 4), squeeze=False)
+    for ax, task in zip(axes[0], tasks):
+        for method, stages in results[task].items():
+            # pretrain -> finetune: the pretrained agent's evaluation, then finetune's evaluations
+            pre, ft = stages["pretrain"], stages["finetune"]
+            t0 = min(r["time"] for r in ft["metrics"]) if ft["metrics"] else 0
+            xs = [pre["minutes"]] + [pre["minutes"] + (r["time"] - t0) / 60 for r in ft["metrics"]
+                                     if r["split"] == "eval" and "return" in r]
+            ys = [pre["eval"]["mean"]] + [r["return"] for r in ft["metrics"] if r["split"] == "eval" and "return" in r]
+            ax.plot(xs, ys, "o-", label=f"{method} pretrain + finetune")
+            sc = stages["scratch"]
+            s0 = min(r["time"] for r in sc["metrics"]) if sc["metrics"] else 0
+            points = [((r["time"] - s0) / 60, r["return"]) for r in sc["metrics"] if r["split"] == "eval" and "return" in r]
+            if points:
+                ax.plot(*zip(*points), "s--", label=f"{method} from scratch")
+        for name, style in (("random", ":"), ("expert", "-.")):
+            ax.axhline(baselines[task][name]["mean"], color="grey", linestyle=style, label=name)
+        ax.set_title(task)
+        ax.set_xlabel("wall-clock minutes (one CPU core per run)")
+        ax.set_ylabel("evaluation return")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--minutes", type=float, default=9.0, help="finetune wall-clock budget per task")
-    parser.add_argument("--tasks", default="pendulum_dual,reacher_blind")
+    parser.add_argument("--tasks", default="reacher_blind,pendulum_dual")
+    parser.add_argument("--methods", default="mvdreamingv2,dreamingv2")
     parser.add_argument("--recipe", default="learn_small")
-    parser.add_argument("--device", default="auto")
-    parser.add_argument("--episodes", type=int, default=5, help="evaluation episodes")
-    parser.add_argument("--keep", type=Path, default=None, help="keep runs and datasets here")
+    parser.add_argument("--pretrain-minutes", type=float, default=6.0)
+    parser.add_argument("--finetune-minutes", type=float, default=3.0)
+    parser.add_argument("--expert-episodes", type=int, default=15)
+    parser.add_argument("--random-episodes", type=int, default=15)
+    parser.add_argument("--noise", type=float, default=1.0, help="expert action noise of the dataset")
+    parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes (seeds EVAL_SEED + i)")
+    parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--out", type=Path, default=REPO / "bench" / "out" / "learn")
     args = parser.parse_args()
-    mvd = [sys.executable, "-m", "mvd_pipeline.cli"]
-    rows = []
-    with tempfile.TemporaryDirectory() as tmp:
-        base = args.keep or Path(tmp)
-        for task in args.tasks.split(","):
-            run, dataset = base / f"learn-{task}", base / "datasets" / "bench" / f"learn-{task}"
-            _run(mvd + ["finetune", "--task", task, "--from-scratch", "--method", "mvdreamingv2", "--recipe", args.recipe,
-                        "--dataset", str(dataset), "--out", str(run), "--device", args.device, "--quiet",
-                        "--set", f"finetune.max_minutes={args.minutes}"])
-            summary_path = run / "eval" / "learn.json"
-            _run(mvd + ["eval", str(run), "--task", task, "--episodes", str(args.episodes), "--json", str(summary_path),
-                        "--device", "cpu"])
-            agent = json.loads(summary_path.read_text())["results"][0]
-            random_returns = json.loads(_run([sys.executable, "-c", RANDOM_SNIPPET, task, str(args.episodes)])
-                                        .stdout.strip().splitlines()[-1])
-            state = json.loads(sorted((run / "checkpoints").glob("step-*"))[-1].joinpath("state.json").read_text())
-            curve = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
-            evals = [(r["step"], r["return"]) for r in curve if r["split"] == "eval"]
-            rows.append((task, state["counters"]["env_steps"], state["counters"]["updates"], agent["mean"], agent["std"],
-                         sum(random_returns) / len(random_returns), evals))
-    print(f"\nlearning check: mvdreamingv2 ({args.recipe}) from scratch, {args.minutes:g} min per task, "
-          f"{args.episodes} evaluation episodes, same seeds for both policies")
-    print(f"{'task':16s} {'env steps':>9s} {'updates':>8s} {'agent return':>16s} {'random return':>14s}")
-    for task, steps, updates, mean, std, rand, evals in rows:
-        print(f"{task:16s} {steps:9d} {updates:8d} {mean:9.1f} +- {std:4.1f} {rand:14.1f}")
-        print(f"{'':16s} eval curve (env step: return): " + ", ".join(f"{s}: {r:.0f}" for s, r in evals))
+    tasks, methods = args.tasks.split(","), args.methods.split(",")
+    out = args.out.resolve()
+    started = time.time()
+    print(f"learning check: {', '.join(methods)} on {', '.join(tasks)}; pretrain {args.pretrain_minutes:g} min + "
+          f"finetune {args.finetune_minutes:g} min, scratch the same total; {args.jobs} runs at a time; {out}", flush=True)
+
+    with ThreadPoolExecutor(args.jobs) as pool:
+        datasets = {t: out / t / "datasets" / "bench" / "mixed" for t in tasks}
+        jobs = {t: pool.submit(collect_mixed, t, datasets[t], args.expert_episodes, args.random_episodes,
+                               args.noise, out / t / "logs") for t in tasks}
+        baseline_jobs = {(t, p): pool.submit(lambda t=t, p=p: json.loads(run(
+            [sys.executable, "-c", BASELINE_SNIPPET, t, p, str(args.episodes)], out / t / "logs" / "baselines.log")
+            .strip().splitlines()[-1])) for t in tasks for p in ("random", "expert")}
+        for job in jobs.values():
+            job.result()
+        print(f"datasets collected ({(time.time() - started) / 60:.1f} min)", flush=True)
+        lanes = {}
+        for t in tasks:
+            for m in methods:
+                lanes[(t, m, "pf")] = pool.submit(lane_pretrain_finetune, t, m, args, datasets[t], out / t / m)
+                lanes[(t, m, "scratch")] = pool.submit(lane_scratch, t, m, args, out / t / m)
+        results: dict = {t: {m: {} for m in methods} for t in tasks}
+        for (t, m, lane), job in lanes.items():
+            results[t][m].update(job.result())
+            print(f"{t} {m} {'pretrain + finetune' if lane == 'pf' else 'from scratch'}: done "
+                  f"({(time.time() - started) / 60:.1f} min)", flush=True)
+        baselines = {t: {} for t in tasks}
+        for (t, p), job in baseline_jobs.items():
+            returns = job.result()
+            mean = sum(returns) / len(returns)
+            baselines[t][p] = {"mean": mean, "std": (sum((r - mean) ** 2 for r in returns) / len(returns)) ** 0.5,
+                               "returns": returns}
+    total = (time.time() - started) / 60
+
+    print(f"\nlearning check ({args.recipe}; {args.episodes} evaluation episodes, the same seeds for every row; "
+          f"{total:.1f} min in all)")
+    print(f"{'task':14s} {'method':13s} {'stage':9s} {'return':>16s} {'env steps':>9s} {'updates':>8s} {'minutes':>7s}")
+    for t in tasks:
+        for p in ("random", "expert"):
+            b = baselines[t][p]
+            print(f"{t:14s} {p:13s} {'':9s} {fmt(b['mean'], b['std'])}")
+        for m in methods:
+            for stage in ("pretrain", "finetune", "scratch"):
+                s = results[t][m][stage]
+                c = s["counters"]
+                print(f"{t:14s} {m:13s} {stage:9s} {fmt(s['eval']['mean'], s['eval']['std'])} "
+                      f"{c.get('env_steps', 0):9d} {c.get('updates', 0):8d} {s['minutes']:7.1f}")
+
+    print("\nprobe R^2 of the true state (ridge on the filtered latent; fit on training episodes, scored on held-out)")
+    for t in tasks:
+        for m in methods:
+            for stage in ("pretrain", "finetune"):
+                table = results[t][m][stage].get("probe")
+                if not table:
+                    continue
+                for row in table["subsets"]:
+                    cells = "  ".join(f"{g} {v:6.2f}" for g, v in row["r2"].items())
+                    print(f"{t:14s} {m:13s} {stage:9s} {row['subset']:18s} {cells}  mean {row['mean']:6.2f}")
+
+    from mvd_pipeline.envs import get_task_spec
+
+    print("\ndiagnostics (last logged values)")
+    for t in tasks:
+        steps = get_task_spec(t).episode_steps
+        for m in methods:
+            for stage in ("pretrain", "finetune", "scratch"):
+                d = diagnostics(results[t][m][stage], steps)
+                print(f"{t:14s} {m:13s} {stage:9s} " + "  ".join(f"{k} {v:.4g}" for k, v in d.items()
+                                                                   if isinstance(v, float)))
+                results[t][m][stage]["diagnostics"] = d
+
+    print("\ngoals (after pretrain + finetune)")
+    for t in tasks:
+        rand, expert = baselines[t]["random"]["mean"], baselines[t]["expert"]["mean"]
+        ours = results[t][methods[0]]["finetune"]["eval"]["mean"]
+        if t == "reacher_blind":
+            met = ours - rand >= 300 and ours >= 0.5 * expert
+        elif t == "pendulum_dual":
+            met = ours - rand >= 100
+        else:
+            met = ours > rand
+        print(f"{t}: {methods[0]} {ours:.1f} against random {rand:.1f}, expert {expert:.1f}: "
+              f"{GOALS.get(t, 'beats random')}: {'met' if met else 'MISSED'}")
+        if len(methods) > 1:
+            other = results[t][methods[1]]["finetune"]["eval"]["mean"]
+            print(f"{t}: {methods[0]} {ours:.1f} against the stacked baseline {methods[1]} {other:.1f}: "
+                  f"{'not worse' if ours >= other else 'WORSE'}")
+
+    plot(results, baselines, out / "curves.png")
+    for t in tasks:
+        for m in methods:
+            for stage in results[t][m].values():
+                stage.pop("metrics", None)
+    (out / "results.json").write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()},
+                                                  "minutes": total, "baselines": baselines, "results": results},
+                                                 indent=1))
+    print(f"\ncurves {out / 'curves.png'}, results {out / 'results.json'}")
 
 
 if __name__ == "__main__":
