@@ -198,11 +198,21 @@ def evaluate(
     device: Annotated[str, typer.Option(help="cpu or cuda.")] = "cpu",
     probe: Annotated[bool, typer.Option("--probe/--no-probe", help="Also fit a linear probe of the true state across "
                                         "the evaluation episodes (probe_r2 in the JSON; needs 2+ episodes).")] = True,
+    baselines: Annotated[Optional[str], typer.Option(help="Also play these reference policies on the same seeds, "
+                                                     "e.g. random,expert.")] = None,
 ):
     """Evaluate a trained agent: mean +- std return, a JSON summary, a video, missing-camera study."""
-    from mvd_pipeline.train.evaluate import evaluate as run_eval, write_json_atomic
+    import numpy as np
+
+    from mvd_pipeline.train.evaluate import baseline_returns, evaluate as run_eval, write_json_atomic
+
+    from mvd_pipeline.policies import POLICIES
 
     present = views.split(",") if views else None
+    baseline_names = [b for b in (baselines or "").split(",") if b]
+    unknown = [b for b in baseline_names if b not in POLICIES]
+    if unknown:
+        raise UserError(f"unknown baseline {unknown[0]!r} in --baselines; known: {', '.join(POLICIES)}")
     results = [run_eval(run, task, episodes, present, video, episode_steps=episode_steps, device=device, probe=probe)]
     if drop_each_view:
         for dropped in results[0].views:
@@ -211,7 +221,11 @@ def evaluate(
                 results.append(run_eval(run, task, episodes, keep, None, episode_steps=episode_steps, device=device,
                                         probe=probe))
     run_dir = run if (Path(run) / "checkpoints").is_dir() else Path(results[0].checkpoint).parents[1]
-    summary = {"task": task, "results": [r.to_dict() for r in results]}
+    summary = {"task": task, "results": [r.to_dict() for r in results], "baselines": {}}
+    for name in baseline_names:
+        returns = baseline_returns(task, name, episodes, episode_steps=episode_steps, views=results[0].views,
+                                   action_repeat=results[0].action_repeat)
+        summary["baselines"][name] = {"returns": returns, "mean": float(np.mean(returns)), "std": float(np.std(returns))}
     name = "all" if present is None else "+".join(present)
     path = write_json_atomic(json_out or Path(run_dir) / "eval" / f"{task}-{name}.json", summary)
     for r in results:
@@ -220,6 +234,9 @@ def evaluate(
         if r.probe_r2:
             typer.echo("  state probe R^2: " + ", ".join(f"{k} {'n/a' if v is None else f'{v:.3f}'}"
                                                          for k, v in r.probe_r2.items()))
+    for name, b in summary["baselines"].items():
+        typer.echo(f"{name + ' policy':12s} on {task}, same seeds {'':17s} return {b['mean']:8.1f} +- {b['std']:6.1f} "
+                   f"over {len(b['returns'])} episodes")
     if probe and results[0].probe_r2 is None:
         typer.echo(f"state probe {results[0].probe_note}")
     if results[0].video:

@@ -36,6 +36,7 @@ class EvalResult:
     video: str | None = None
     probe_r2: dict[str, float | None] | None = None  # linear probe of the state, per group (None: not run)
     probe_note: str | None = None  # how it was computed, or why it was skipped
+    action_repeat: int | None = None  # the checkpoint's (None: the task's default)
 
     @property
     def mean(self) -> float:
@@ -151,7 +152,7 @@ def evaluate(run: Path, task: str, episodes: int = 10, present: list[str] | None
     return EvalResult(task=task, checkpoint=str(checkpoint.path), step=checkpoint.step,
                       method=checkpoint.agent_description["method"], views=views,
                       present=list(present or views), returns=returns, video=video_path,
-                      probe_r2=probe_r2, probe_note=probe_note)
+                      probe_r2=probe_r2, probe_note=probe_note, action_repeat=action_repeat)
 
 
 def probe_state(task: str, data: list) -> tuple[dict[str, float | None] | None, str]:
@@ -169,3 +170,19 @@ def probe_state(task: str, data: list) -> tuple[dict[str, float | None] | None, 
     note = (f"ridge from the policy's filtered (h, z) to the state, {folds}-fold cross-validation over "
             f"{len(data)} episodes (each scored by a fit on the others); R^2 = 1 - SSE/SST per group")
     return {k: (float(v) if np.isfinite(v) else None) for k, v in r2.items()}, note
+
+
+def baseline_returns(task: str, policy: str, episodes: int, seed: int = EVAL_SEED, episode_steps: int | None = None,
+                     action_repeat: int | None = None, views: list[str] | None = None) -> list[float]:
+    """Returns of a reference policy (`random`, `expert`) on the same seeds and episode settings as an
+    evaluated agent: the numbers every claim of learning stands beside."""
+    from mvd_pipeline.policies import POLICIES, make_policy
+
+    if policy not in POLICIES:
+        raise UserError(f"unknown baseline {policy!r}; known: {', '.join(POLICIES)}")
+    env = make_env(task, views=views, seed=seed, episode_steps=episode_steps, action_repeat=action_repeat)
+    try:
+        actor = make_policy(policy, env)
+        return [play_episode(env, actor, seed=seed + i).episode_return for i in range(episodes)]
+    finally:
+        env.close()

@@ -117,3 +117,23 @@ def test_a_time_limit_stops_at_the_first_episode_end(pretrained, tmp_path, mvd):
     assert result.returncode == 0, result.stderr
     assert "time limit" in result.stderr
     assert load_checkpoint(out).state["counters"]["env_steps"] == STEPS
+
+
+def test_eval_plays_baselines_on_the_same_seeds(pretrained, mvd, tmp_path):
+    from mvd_pipeline.envs import make_env
+    from mvd_pipeline.policies import RandomPolicy
+    from mvd_pipeline.rollout import play_episode
+    from mvd_pipeline.train.evaluate import EVAL_SEED
+
+    _, run = pretrained
+    result = mvd("eval", str(run), "--task", "pendulum_dual", "--episodes", "2", "--episode-steps", "40",
+                 "--baselines", "random,expert", "--json", str(tmp_path / "b.json"))
+    assert result.returncode == 0, result.stderr
+    baselines = json.loads((tmp_path / "b.json").read_text())["baselines"]
+    assert set(baselines) == {"random", "expert"} and len(baselines["random"]["returns"]) == 2
+    env = make_env("pendulum_dual", episode_steps=40)
+    expected = [play_episode(env, RandomPolicy(env), seed=EVAL_SEED + i).episode_return for i in range(2)]
+    assert baselines["random"]["returns"] == pytest.approx(expected)
+    assert "random policy" in result.stdout and "expert policy" in result.stdout
+    bad = mvd("eval", str(run), "--task", "pendulum_dual", "--baselines", "oracle")
+    assert bad.returncode == 2 and "unknown baseline 'oracle'" in bad.stderr
