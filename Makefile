@@ -9,7 +9,7 @@ export HF_HUB_OFFLINE ?= 1
 export TOKENIZERS_PARALLELISM := false
 
 DEMO_ROOT ?= datasets
-DEMO_REPO ?= local/demo_pendulum_dual
+DEMO_REPO ?= local/demo_reacher_blind
 
 .PHONY: install test demo collect bench bench-learn clean help
 
@@ -33,17 +33,22 @@ test: $(STAMP)
 	$(PY) -m pytest -q
 
 DEMO_RUN ?= runs/demo
-# The whole path on a small embedded default (minutes on a laptop CPU): collect -> pretrain ->
-# finetune -> eval. Re-running appends a few episodes and starts fresh runs.
+# The whole path on a small embedded default (minutes on a laptop CPU), ending in numbers that mean
+# something: a blind-reacher dataset of scripted-expert (noisy) and random episodes -> a short pretrain
+# -> the linear probe of the true state (all cameras and each alone) -> a short finetune -> eval of the
+# agent beside the random and expert policies on the same seeds (and with each camera left out).
+# Re-running appends a few episodes and starts fresh runs.
 demo: $(STAMP)
-	$(VENV)/bin/mvd collect pendulum_dual --episodes 4 --episode-steps 100 --root $(DEMO_ROOT) --repo-id $(DEMO_REPO)
+	$(VENV)/bin/mvd collect reacher_blind --policy expert --noise 0.5 --episodes 6 --episode-steps 100 --root $(DEMO_ROOT) --repo-id $(DEMO_REPO) --quiet
+	$(VENV)/bin/mvd collect reacher_blind --policy random --episodes 4 --episode-steps 100 --root $(DEMO_ROOT) --repo-id $(DEMO_REPO) --quiet
 	rm -rf $(DEMO_RUN) $(DEMO_RUN)-ft
-	$(VENV)/bin/mvd pretrain --dataset $(DEMO_ROOT)/$(DEMO_REPO) --method mvdreamingv2 --recipe smoke --steps 60 --out $(DEMO_RUN)
-	$(VENV)/bin/mvd finetune --task pendulum_dual --from $(DEMO_RUN) --dataset $(DEMO_ROOT)/$(DEMO_REPO) --recipe smoke --env-steps 200 --episode-steps 100 --out $(DEMO_RUN)-ft
-	$(VENV)/bin/mvd eval $(DEMO_RUN)-ft --task pendulum_dual --episodes 2 --episode-steps 100 --video $(DEMO_RUN)-ft/eval.mp4 --drop-each-view
+	$(VENV)/bin/mvd pretrain --dataset $(DEMO_ROOT)/$(DEMO_REPO) --method mvdreamingv2 --recipe learn_small --steps 120 --set train.eval_every=60 --out $(DEMO_RUN) --quiet
+	$(VENV)/bin/mvd probe $(DEMO_RUN) --dataset $(DEMO_ROOT)/$(DEMO_REPO) --quiet
+	$(VENV)/bin/mvd finetune --task reacher_blind --from $(DEMO_RUN) --dataset $(DEMO_ROOT)/$(DEMO_REPO) --recipe learn_small --env-steps 200 --episode-steps 100 --out $(DEMO_RUN)-ft --quiet
+	$(VENV)/bin/mvd eval $(DEMO_RUN)-ft --task reacher_blind --episodes 3 --episode-steps 100 --baselines random,expert --video $(DEMO_RUN)-ft/eval.mp4 --drop-each-view
 	$(VENV)/bin/mvd plot $(DEMO_RUN)
 	@echo "dataset:  $(DEMO_ROOT)/$(DEMO_REPO)   (LeRobotDataset('$(DEMO_REPO)', root='$(DEMO_ROOT)/$(DEMO_REPO)'))"
-	@echo "pretrain: $(DEMO_RUN)/checkpoints, $(DEMO_RUN)/metrics.jsonl, $(DEMO_RUN)/pictures/, $(DEMO_RUN)/curves.png"
+	@echo "pretrain: $(DEMO_RUN)/checkpoints, $(DEMO_RUN)/metrics.jsonl, $(DEMO_RUN)/pictures/, $(DEMO_RUN)/curves.png, $(DEMO_RUN)/probe/"
 	@echo "finetune: $(DEMO_RUN)-ft/checkpoints, video $(DEMO_RUN)-ft/eval.mp4"
 
 TASK ?= pendulum_dual
@@ -60,9 +65,10 @@ bench: $(STAMP)
 	$(PY) bench/bench_pretrain.py
 	$(PY) bench/bench_update.py
 
-# Learning check (not a test): mvdreamingv2 vs random on pendulum_dual and reacher_blind, ~20 min on 2 cores.
+# Learning check (not a test, ~45 min on 2 cores): mvdreamingv2 and dreamingv2 on reacher_blind and
+# pendulum_dual, pretrain -> finetune and from scratch, beside random and expert on the same seeds.
 bench-learn: $(STAMP)
-	$(PY) bench/bench_learn.py --minutes 9
+	$(PY) bench/bench_learn.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache bench/out
