@@ -22,16 +22,20 @@ def _wrap(angle):
     return (angle + np.pi) % (2 * np.pi) - np.pi
 
 
-class ReacherExpert:
-    """IK to the target, PD on the joint angles (torque = gear .05 x action, so gains are in action units)."""
-
-    kp, kd = 4.0, 0.25
+class _FeedbackExpert:
+    """An expert that is a pure function of the simulator's state: nothing to reset per episode."""
 
     def __init__(self, env):
         self.env = env
 
     def reset(self, seed: int) -> None:
         pass
+
+
+class ReacherExpert(_FeedbackExpert):
+    """IK to the target, PD on the joint angles (torque = gear .05 x action, so gains are in action units)."""
+
+    kp, kd = 4.0, 0.25
 
     def act(self, observation) -> np.ndarray:
         s = self.env.expert_state()
@@ -53,7 +57,7 @@ _MASS, _LENGTH, _G = 1.0, 0.5, 9.81  # the bob; pole and base are massless
 _INERTIA = _MASS * _LENGTH**2 + 0.4 * _MASS * 0.05**2  # point mass + the 5 cm sphere
 
 
-class PendulumExpert:
+class PendulumExpert(_FeedbackExpert):
     """Energy-based swing-up, PD balance once near the top.
 
     orientation = (zz, xz) of the pole frame = (cos, sin) of the hinge angle from upright; the torque
@@ -63,12 +67,6 @@ class PendulumExpert:
 
     balance_cos = np.cos(np.deg2rad(30))  # inside this cone: balance, outside: pump
     kp, kd, k_energy = 10.0, 1.0, 5.0  # k_energy: saturates until 0.2 J short (damping eats the rest)
-
-    def __init__(self, env):
-        self.env = env
-
-    def reset(self, seed: int) -> None:
-        pass
 
     def act(self, observation) -> np.ndarray:
         s = self.env.expert_state()
