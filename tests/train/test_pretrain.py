@@ -174,3 +174,15 @@ def test_ctrl_c_writes_a_checkpoint_and_exits_130(pendulum, tmp_path):
     assert proc.returncode == 130, stderr
     logged = max(r["step"] for r in _rows(run, "train"))
     assert load_checkpoint(run).step >= logged >= 3  # written on the way out, not at a periodic step
+
+
+def test_a_time_limit_stops_pretraining_with_a_checkpoint(pendulum, tmp_path, mvd):
+    run = tmp_path / "timed"
+    result = mvd("pretrain", "--dataset", str(pendulum), "--method", "mvdreamingv2", "--steps", "100000",
+                 "--out", str(run), *SMOKE, "--set", "train.max_minutes=0.05")
+    assert result.returncode == 0, result.stderr
+    assert "time limit of 0.05 min reached" in result.stderr
+    rows = _rows(run, "train")
+    assert 0 < rows[-1]["step"] < 100000
+    assert _rows(run, "eval")[-1]["step"] == rows[-1]["step"]  # held-out metrics at the stop
+    assert (run / "checkpoints" / f"step-{rows[-1]['step']:09d}").is_dir()
