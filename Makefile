@@ -33,7 +33,7 @@ test: $(STAMP)
 	$(PY) -m pytest -q
 
 DEMO_RUN ?= runs/demo
-# The whole path on a small embedded default (13 min on 2 CPU cores), ending in numbers that mean
+# The whole path on a small embedded default (under 2 min on 2 CPU cores), ending in numbers that mean
 # something: a blind-reacher dataset of scripted-expert (noisy) and random episodes -> a short pretrain
 # -> the linear probe of the true state (all cameras and each alone) -> a short finetune -> eval of the
 # agent beside the random and expert policies on the same seeds (and with each camera left out).
