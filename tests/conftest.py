@@ -23,3 +23,12 @@ def run_mvd(*args: str, timeout: float = 600, env: dict | None = None, cwd: Path
 @pytest.fixture
 def mvd():
     return run_mvd
+
+
+def one_line_error(result, *needles):
+    """Bad input ends in exit 2 and one stderr line `error: ...` naming each needle."""
+    assert result.returncode == 2, (result.stdout, result.stderr)
+    lines = [line for line in result.stderr.strip().splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: "), result.stderr
+    for needle in needles:
+        assert needle in lines[0], lines[0]

@@ -4,14 +4,7 @@ import os
 import stat
 
 import pytest
-
-
-def _one_line_error(result, *needles):
-    assert result.returncode == 2, (result.stdout, result.stderr)
-    lines = [line for line in result.stderr.strip().splitlines() if line.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error: "), result.stderr
-    for needle in needles:
-        assert needle in lines[0], lines[0]
+from conftest import one_line_error as _one_line_error
 
 
 @pytest.mark.parametrize("args, needles", [

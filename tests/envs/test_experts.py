@@ -16,6 +16,7 @@ from mvd_pipeline.data.hub import read_provenance
 from mvd_pipeline.envs import make_env
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.policies import check_policy, make_policy
+from conftest import one_line_error as _one_line_error
 
 LIFT_PROBE = Path(__file__).with_name("lift_expert_probe.py")
 SEEDS = (1_000_000, 1_000_001, 1_000_002)
@@ -99,14 +100,6 @@ def test_lift_expert_lifts_the_cube():
 
 
 # --- the command line -----------------------------------------------------------------------------
-
-def _one_line_error(result, *needles):
-    assert result.returncode == 2, (result.stdout, result.stderr)
-    lines = [line for line in result.stderr.strip().splitlines() if line.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error: "), result.stderr
-    for needle in needles:
-        assert needle in lines[0], lines[0]
-
 
 def _actions(path: Path) -> np.ndarray:
     import pandas as pd
