@@ -13,16 +13,19 @@ import typer
 
 from mvd_pipeline import __version__
 from mvd_pipeline.errors import UserError
+from mvd_pipeline.signals import interrupted_exit_code, stop_on_sigterm
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="mvd-pipeline: multi-camera LeRobot datasets and Multi-View Dreaming world models.")
 
 
 def _one_line_errors(command):
-    """Bad input ends in `error: ...` on one line and exit 2; Ctrl-C in exit 130."""
+    """Bad input ends in `error: ...` on one line and exit 2; Ctrl-C in exit 130, SIGTERM (which takes
+    the same clean path) in exit 143."""
 
     @functools.wraps(command)
     def wrapper(*args, **kwargs):
+        stop_on_sigterm()
         try:
             return command(*args, **kwargs)
         except UserError as e:
@@ -30,7 +33,7 @@ def _one_line_errors(command):
             raise typer.Exit(code=e.exit_code) from None
         except KeyboardInterrupt:
             typer.echo("interrupted", err=True)
-            raise typer.Exit(code=130) from None
+            raise typer.Exit(code=interrupted_exit_code()) from None
 
     return wrapper
 
@@ -76,7 +79,7 @@ def collect(
     if result.interrupted:
         typer.echo("interrupted: the episode in progress was dropped; run the same command to continue",
                    err=True)
-        raise typer.Exit(code=130)
+        raise typer.Exit(code=interrupted_exit_code())
 
 
 @app.command()
@@ -104,16 +107,34 @@ def pull(
     typer.echo(pull_dataset(repo_id, root))
 
 
-def _recipe(recipe: Optional[str], method: Optional[str], overrides: list[str], **flags):
-    """The recipe file, then --set overrides, then the dedicated flags (the most specific wins)."""
-    from mvd_pipeline.config import load_recipe
+def _recipe(recipe: Optional[str], method: Optional[str], overrides: list[str], resume_run: Optional[Path] = None,
+            override: bool = False, **flags):
+    """The recipe file, then --set overrides, then the dedicated flags (the most specific wins). A resumed
+    run (`resume_run`, once it has a checkpoint) goes on with the recipe it was started with; what this
+    command adds is laid over that one and must agree with it unless `override`."""
+    from mvd_pipeline.config import Recipe, load_recipe, resume_recipe
+    from mvd_pipeline.train.checkpoint import stored_recipe
 
     extra = [f"{key}={value!r}" if isinstance(value, str) else f"{key}={str(value).lower()}"
              for key, value in flags.items() if value is not None]
-    loaded = load_recipe(recipe, [*overrides, *extra])
+    stored = stored_recipe(resume_run) if resume_run is not None else None
+    if stored is not None:
+        if recipe is None and not method and not overrides and not extra:
+            return resume_recipe(stored, None, override, resume_run)
+        requested = load_recipe(recipe, [*overrides, *extra], base=None if recipe else Recipe.from_dict(stored))
+        if method:
+            requested.method = method
+        return resume_recipe(stored, requested, override, resume_run)
+    loaded = load_recipe(recipe or "base", [*overrides, *extra])
     if method:
         loaded.method = method
     return loaded
+
+
+RecipeOption = Annotated[Optional[str], typer.Option(help="Recipe name in recipes/ or a TOML path [default: base; "
+                                                     "with --resume, the run's own].")]
+OverrideOption = Annotated[bool, typer.Option(help="With --resume: apply --recipe/--set values that differ from "
+                                              "the run's own recipe (otherwise refused).")]
 
 
 SetOption = Annotated[Optional[list[str]], typer.Option("--set", help="Override a recipe value: section.key=value "
@@ -126,7 +147,7 @@ def pretrain(
     dataset: Annotated[str, typer.Option(help="Dataset folder, or a Hub repo id USER/NAME (pulled into --root).")],
     out: Annotated[Path, typer.Option(help="Run folder: checkpoints, metrics.jsonl, tensorboard/, pictures/.")],
     method: Annotated[Optional[str], typer.Option(help="One of the six methods [default: the recipe's].")] = None,
-    recipe: Annotated[Optional[str], typer.Option(help="Recipe name in recipes/ or a TOML path.")] = "base",
+    recipe: RecipeOption = None,
     steps: Annotated[Optional[int], typer.Option(help="Total gradient updates (train.steps).")] = None,
     resume: Annotated[bool, typer.Option(help="Continue the run in --out from its newest checkpoint.")] = False,
     device: Annotated[Optional[str], typer.Option(help="auto, cpu or cuda (train.device).")] = None,
@@ -134,19 +155,20 @@ def pretrain(
     views: Annotated[Optional[str], typer.Option(help="Comma-separated cameras of the dataset to use.")] = None,
     root: Annotated[Path, typer.Option(help="Datasets root for Hub ids.")] = Path("datasets"),
     overrides: SetOption = None,
+    override: OverrideOption = False,
     quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
 ):
     """Pretrain a world model (and actor-critic) offline on a LeRobot dataset."""
     from mvd_pipeline.train.pretrain import pretrain as run_pretrain
 
-    loaded = _recipe(recipe, method, overrides or [], **{"train.steps": steps, "train.device": device,
-                                                         "train.seed": seed, "train.views": views})
+    loaded = _recipe(recipe, method, overrides or [], out if resume else None, override,
+                     **{"train.steps": steps, "train.device": device, "train.seed": seed, "train.views": views})
     result = run_pretrain(dataset, loaded, out, resume=resume, root=root, show_progress=not quiet)
     typer.echo(f"run {result.run_dir}: step {result.step}, checkpoint {result.checkpoint}")
     typer.echo(f"metrics {result.metrics}" + (f", pictures {result.pictures[-1]}" if result.pictures else ""))
     if result.interrupted:
         typer.echo("interrupted: checkpoint written; continue with --resume", err=True)
-        raise typer.Exit(code=130)
+        raise typer.Exit(code=interrupted_exit_code())
 
 
 @app.command()
@@ -159,19 +181,21 @@ def finetune(
     from_scratch: Annotated[bool, typer.Option(help="Start from a fresh model (needs --method or the recipe's).")] = False,
     method: Annotated[Optional[str], typer.Option(help="Method, with --from-scratch.")] = None,
     env_steps: Annotated[Optional[int], typer.Option(help="Budget in environment steps (finetune.env_steps).")] = None,
-    recipe: Annotated[Optional[str], typer.Option(help="Recipe name in recipes/ or a TOML path.")] = "base",
+    recipe: RecipeOption = None,
     episode_steps: Annotated[Optional[int], typer.Option(help="Cap on agent steps per episode.")] = None,
     resume: Annotated[bool, typer.Option(help="Continue the run in --out (same env-step counter).")] = False,
     device: Annotated[Optional[str], typer.Option(help="auto, cpu or cuda.")] = None,
     seed: Annotated[Optional[int], typer.Option(help="train.seed")] = None,
     overrides: SetOption = None,
+    override: OverrideOption = False,
     quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
 ):
     """Train online: act with the actor, append episodes to the dataset, learn in imagination."""
     from mvd_pipeline.train.finetune import finetune as run_finetune
 
-    loaded = _recipe(recipe, method, overrides or [], **{"finetune.env_steps": env_steps, "train.device": device,
-                                                         "train.seed": seed, "finetune.episode_steps": episode_steps})
+    loaded = _recipe(recipe, method, overrides or [], out if resume else None, override,
+                     **{"finetune.env_steps": env_steps, "train.device": device, "train.seed": seed,
+                        "finetune.episode_steps": episode_steps})
     result = run_finetune(task, out, loaded, dataset, from_run=from_run, from_scratch=from_scratch, resume=resume,
                           show_progress=not quiet)
     typer.echo(f"run {result.run_dir}: {result.env_steps} env steps, {result.episodes} episodes appended to "
@@ -181,7 +205,7 @@ def finetune(
         typer.echo(f"evaluation return {value:.1f} at env step {step}")
     if result.interrupted:
         typer.echo("interrupted: continue with --resume", err=True)
-        raise typer.Exit(code=130)
+        raise typer.Exit(code=interrupted_exit_code())
 
 
 @app.command(name="eval")

@@ -42,6 +42,8 @@ class TrainConfig:
     log_every: int = 100
     eval_every: int = 5_000  # held-out metrics and the Fig. 8 picture
     checkpoint_every: int = 5_000
+    checkpoint_minutes: float = 10.0  # also a checkpoint after this much wall-clock since the last (pretrain and
+    # finetune), so a kill -9 loses at most this much work whatever the step rate; 0 = by steps only
     keep_checkpoints: int = 3
     holdout_fraction: float = 0.1  # episodes kept out of training for the evaluation metrics
     probe_episodes: int = 8  # linear state probe at eval_every: fit on <= N train, score on <= N held-out; 0 = off
@@ -110,7 +112,18 @@ def _coerce(value, annotation, where: str):
     return value
 
 
+# Values another input owns: a recipe or --set that names them would be silently overwritten.
+OWNED_KEYS = {
+    "world_model.latent": "the method (--method, or the recipe's top-level method = ...)",
+    "world_model.objective": "the method (--method, or the recipe's top-level method = ...)",
+    "world_model.view_fusion": "the method (--method, or the recipe's top-level method = ...)",
+    "agent.device": "--device (train.device)",
+}
+
+
 def _apply(recipe: Recipe, data: dict, source: str) -> None:
+    """Fill `recipe` from a recipe file's (or --set's) sections; source "config" is a stored
+    `Recipe.to_dict()`, which also holds the owned values and may set them."""
     targets = _section_targets(recipe)
     for key, value in data.items():
         if key in PASSIVE_SECTIONS:
@@ -127,6 +140,9 @@ def _apply(recipe: Recipe, data: dict, source: str) -> None:
             if name not in fields:
                 raise UserError(f"unknown recipe key {key}.{name} in {source}; known keys in [{key}]: "
                                 f"{', '.join(fields)}")
+            if f"{key}.{name}" in OWNED_KEYS and source != "config":
+                raise UserError(f"recipe key {key}.{name} in {source} is set by {OWNED_KEYS[f'{key}.{name}']}; "
+                                "remove it from the recipe")
             setattr(target, name, _coerce(item, hints[name], f"{key}.{name}"))
 
 
@@ -166,9 +182,11 @@ def parse_override(text: str) -> tuple[str, str, object]:
     return section, key, value
 
 
-def load_recipe(name: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> Recipe:
-    """Defaults, then the recipe file chain (base first), then `section.key=value` overrides."""
-    recipe = Recipe()
+def load_recipe(name: str | Path | None = None, overrides: list[str] | tuple[str, ...] = (),
+                base: Recipe | None = None) -> Recipe:
+    """Defaults (or a copy of `base`), then the recipe file chain (base first), then `section.key=value`
+    overrides."""
+    recipe = Recipe() if base is None else Recipe.from_dict(base.to_dict())
     if name is not None:
         for path, data in _read_recipe_file(find_recipe(name)):
             _apply(recipe, data, source=str(path))
@@ -177,3 +195,36 @@ def load_recipe(name: str | Path | None = None, overrides: list[str] | tuple[str
         data = {"method": value} if (section, key) == ("recipe", "method") else {section: {key: value}}
         _apply(recipe, data, source="--set")
     return recipe
+
+
+# What a resumed run may change without --override: its budget and where it runs, not how it learns.
+RESUME_FREE_KEYS = ("train.steps", "train.max_minutes", "train.device", "finetune.env_steps", "finetune.max_minutes")
+
+
+def flat_recipe(recipe: Recipe) -> dict[str, object]:
+    """{"method": ..., "section.key": value} over every section (agent's parts as their own sections)."""
+    values: dict[str, object] = {"method": recipe.method}
+    for section, target in _section_targets(recipe).items():
+        for f in dataclasses.fields(target):
+            if f.name not in ("world_model", "behavior"):
+                values[f"{section}.{f.name}"] = getattr(target, f.name)
+    return values
+
+
+def resume_recipe(stored: dict, requested: Recipe | None, override: bool, run: Path) -> Recipe:
+    """The recipe a resumed run goes on with: the one it was started with (`stored`, from its checkpoint).
+    `requested` is the command's own (None when it names no recipe, --set or setting flag); it may change
+    the budget and the device (RESUME_FREE_KEYS); any other difference is refused unless `override`."""
+    started = Recipe.from_dict(stored)
+    if requested is None:
+        return started
+    before, after = flat_recipe(started), flat_recipe(requested)
+    changed = [k for k in before if before[k] != after[k] and k not in RESUME_FREE_KEYS and k not in OWNED_KEYS]
+    if changed and not override:
+        key = changed[0]
+        more = f" (and {len(changed) - 1} more: {', '.join(changed[1:4])}{', ...' if len(changed) > 4 else ''})" \
+            if len(changed) > 1 else ""
+        raise UserError(f"cannot resume {run} with other settings: it was started with {key} = {before[key]!r}, "
+                        f"this command gives {after[key]!r}{more}; drop the --recipe/--set values that differ "
+                        "(a resumed run uses its own recipe), or pass --override to apply them")
+    return requested

@@ -53,7 +53,7 @@ from pathlib import Path
 import numpy as np
 
 from mvd_pipeline.data.features import ACTION, DONE, REWARD, TRUNCATED, image_key, views_of
-from mvd_pipeline.data.writer import is_lerobot_dataset, read_info, sidecar
+from mvd_pipeline.data.writer import check_metadata, is_lerobot_dataset, read_info, sidecar
 from mvd_pipeline.errors import UserError
 
 CACHE_FORMAT = 1
@@ -160,13 +160,10 @@ def _read_source(path: Path, views: list[str] | None, image_size: int) -> _Sourc
 
     if not is_lerobot_dataset(path):
         raise UserError(f"{path} is not a LeRobot dataset (no meta/info.json); pass a dataset folder")
-    try:
-        info = read_info(path)
-        features = info["features"]
-        fps = float(info["fps"])
-    except (OSError, ValueError, KeyError) as e:
-        raise UserError(f"cannot read {path / 'meta/info.json'}: {e}; the dataset is damaged, "
-                        "re-download or re-collect it") from e
+    check_metadata(path)
+    info = read_info(path)
+    features = info["features"]
+    fps = float(info["fps"])
     available = views_of(features)
     if not available:
         raise UserError(f"{path} has no camera (no observation.images.* feature); the world model needs "

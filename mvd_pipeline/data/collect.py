@@ -19,13 +19,14 @@ from pathlib import Path
 
 from mvd_pipeline.data.episodes import EpisodeRecord
 from mvd_pipeline.data.features import dataset_features
-from mvd_pipeline.data.writer import (BackgroundDatasetWriter, DatasetSpec, DatasetWriter,
-                                      is_lerobot_dataset, read_info, sidecar)
+from mvd_pipeline.data.writer import (BackgroundDatasetWriter, DatasetSpec, DatasetWriter, check_metadata,
+                                      committed_info, is_lerobot_dataset, read_info, sidecar)
 from mvd_pipeline.envs import TASK_SIMULATOR, get_task_spec, make_env, resolve_views
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.policies import check_policy, make_policy
 from mvd_pipeline.progress import EpisodeProgress
 from mvd_pipeline.rollout import play_episode
+from mvd_pipeline.signals import die_with_parent, stop_on_sigterm
 
 _REPO_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*/[A-Za-z0-9][A-Za-z0-9._-]*$")
 
@@ -88,7 +89,10 @@ def _validate(cfg: CollectConfig) -> Path:
         raise UserError(f"--workers must be at least 1, not {cfg.workers}")
     views = resolve_views(get_task_spec(cfg.task), cfg.views)
     check_policy(cfg.policy, cfg.task, views, cfg.size, cfg.noise)
-    return dataset_path(cfg.root, cfg.repo_id)
+    path = dataset_path(cfg.root, cfg.repo_id)
+    if is_lerobot_dataset(path):
+        check_metadata(path)  # before any simulator starts: a damaged dataset is one line, nothing changed
+    return path
 
 
 def dataset_spec_for_env(task_name: str, env, path: Path, repo_id: str, video: bool = True) -> DatasetSpec:
@@ -99,7 +103,7 @@ def dataset_spec_for_env(task_name: str, env, path: Path, repo_id: str, video: b
         raise UserError(f"action repeat {env.action_repeat} gives {fps:.3f} fps; LeRobot needs an "
                         "integer fps, choose another --action-repeat")
     # Per-dimension state names ("arm_angles.0", ...); an existing dataset keeps the ones it has.
-    names = (read_info(path)["features"].get("observation.state", {}).get("names") if is_lerobot_dataset(path)
+    names = (committed_info(path)["features"].get("observation.state", {}).get("names") if is_lerobot_dataset(path)
              else task.state_names(env.state_dim))
     features = dataset_features(env.views, env.size, env.state_dim, task.action_dim, video,
                                 state_names=names if isinstance(names, list) and len(names) == env.state_dim else None)
@@ -181,7 +185,11 @@ def collect(cfg: CollectConfig, show_progress: bool = True) -> CollectResult:
 def _shard_main(cfg: CollectConfig, path: Path, repo_id: str, episodes: int, first_index: int, queue) -> None:
     import signal
 
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides; it stops us via terminate
+    # The parent decides about Ctrl-C; it stops us with SIGTERM (terminate), which, like a SIGTERM sent
+    # to the whole group, drops the episode in progress and writes the finished ones to our shard.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    stop_on_sigterm()
+    die_with_parent(signal.SIGTERM)  # a parent killed with -9 leaves no worker playing on
 
     def report(episode: EpisodeRecord) -> None:
         queue.put(("episode", len(episode), episode.episode_return))
@@ -189,6 +197,8 @@ def _shard_main(cfg: CollectConfig, path: Path, repo_id: str, episodes: int, fir
     try:
         _play_into(cfg, path, repo_id, episodes, first_index, report)
         queue.put(("done", str(path)))
+    except KeyboardInterrupt:
+        pass  # stopped while closing: the spool keeps the finished episodes, the parent settles the shard
     except UserError as e:
         queue.put(("error", str(e)))
     except Exception as e:  # noqa: BLE001 - reported to the parent as one line

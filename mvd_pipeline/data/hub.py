@@ -12,7 +12,8 @@ import os
 from pathlib import Path
 
 from mvd_pipeline.data.features import views_of
-from mvd_pipeline.data.writer import is_lerobot_dataset, read_info, sidecar, spooled_files, spool_dir
+from mvd_pipeline.data.writer import (check_metadata, is_lerobot_dataset, read_info, sidecar, spooled_files,
+                                      spool_dir)
 from mvd_pipeline.errors import UserError
 
 PROVENANCE = "meta/mvd_provenance.json"  # our collection log inside the dataset (lerobot ignores it)
@@ -103,6 +104,7 @@ def push_dataset(root: Path | str, repo_id: str, private: bool = False) -> str:
     if spooled_files(spool_dir(path)) or sidecar(path, "txn").exists():
         raise UserError(f"{path} has unfinished writes from an interrupted run; run the same `mvd collect` "
                         "again (it finishes them) before pushing")
+    check_metadata(path)  # before any network: a damaged file is named here, not deep in lerobot
     _require_online(f"push {repo_id}")
     from huggingface_hub import get_token
 

@@ -24,7 +24,6 @@ process so that video encoding overlaps with simulation on another core.
 
 from __future__ import annotations
 
-import fcntl
 import json
 import multiprocessing as mp
 import os
@@ -39,6 +38,8 @@ from mvd_pipeline.data.episodes import EpisodeRecord
 from mvd_pipeline.data.features import (ACTION, DONE, REWARD, STATE, TRUNCATED, image_key,
                                         schema_mismatch, views_of)
 from mvd_pipeline.errors import UserError
+from mvd_pipeline.locks import hold_exclusive
+from mvd_pipeline.signals import die_with_parent, leave_stops_to_parent
 
 # Files lerobot's writer rewrites in place; everything else it writes is a new file.
 _MUTABLE_META = ("meta/info.json", "meta/stats.json", "meta/tasks.parquet")
@@ -72,9 +73,63 @@ def is_lerobot_dataset(path: Path) -> bool:
     return (path / "meta" / "info.json").is_file()
 
 
+def _damaged(file: Path, reason: str) -> UserError:
+    dataset = file.parent.parent if file.parent.name == "meta" else file.parents[3]
+    return UserError(f"dataset metadata file {file} is damaged ({reason}), so lerobot cannot open {dataset}; "
+                     "restore the file (from a copy, or pull the dataset again with `mvd pull`), or use another "
+                     "--repo-id / dataset")
+
+
+def _read_json_object(file: Path) -> dict:
+    try:
+        data = json.loads(file.read_text())
+    except UnicodeDecodeError as e:
+        raise _damaged(file, f"not text: {e.reason}") from None
+    except json.JSONDecodeError as e:
+        raise _damaged(file, f"not valid JSON: {e.msg} at line {e.lineno} column {e.colno}") from None
+    if not isinstance(data, dict):
+        raise _damaged(file, f"a JSON {type(data).__name__}, not an object")
+    return data
+
+
 def read_info(path: Path) -> dict:
-    with open(path / "meta" / "info.json") as f:
-        return json.load(f)
+    """meta/info.json of the dataset at `path`; a damaged file is a one-line UserError."""
+    file = path / "meta" / "info.json"
+    info = _read_json_object(file)
+    for key, kind in (("features", dict), ("fps", (int, float)), ("total_episodes", int)):
+        if not isinstance(info.get(key), kind) or isinstance(info.get(key), bool):
+            raise _damaged(file, f"no valid {key!r} entry")
+    return info
+
+
+def committed_info(path: Path) -> dict:
+    """info.json as last committed: during a half-written session (a writer was killed), the snapshot that
+    the next writer restores, since lerobot rewrites info.json in place."""
+    saved = sidecar(path, "txn") / "meta__info.json"
+    return _read_json_object(saved) if (sidecar(path, "txn") / "files.json").is_file() and saved.is_file() \
+        else read_info(path)
+
+
+def check_metadata(path: Path) -> None:
+    """Every metadata file lerobot reads when it opens the dataset at `path` (info.json, stats.json,
+    tasks.parquet, episodes/*/*.parquet) parses; else one UserError naming the file and the fix. A dataset
+    with a half-written session is left to the writer, whose recovery restores these files first."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    if (sidecar(path, "txn") / "files.json").is_file():
+        return
+    read_info(path)
+    stats = path / "meta" / "stats.json"
+    if stats.is_file():
+        _read_json_object(stats)
+    for file in [path / "meta" / "tasks.parquet", *sorted((path / "meta" / "episodes").glob("*/*.parquet"))]:
+        if file.is_file():
+            try:
+                pq.read_metadata(file)
+            except (OSError, pa.ArrowException) as e:
+                first = str(e).splitlines()[0][:160] if str(e) else type(e).__name__
+                raise _damaged(file, f"not a readable parquet file: {first}") from None
 
 
 def _atomic_write_text(path: Path, text: str) -> None:
@@ -139,8 +194,12 @@ class DatasetWriter:
         self._check_writable()
         self._lock()
         try:
-            self._check_existing()  # before recovery: refusing touches nothing
+            half_written = (sidecar(self.path, "txn") / "files.json").is_file()
+            if not half_written:
+                self._check_existing()  # before recovery: refusing touches nothing
             self.recover()
+            if half_written:
+                self._check_existing()  # recovery restored the metadata lerobot rewrites in place
         except BaseException:
             self.close()
             raise
@@ -157,20 +216,15 @@ class DatasetWriter:
             raise UserError(f"dataset folder {parent} is not writable; choose a writable --root")
 
     def _lock(self) -> None:
-        lock_path = sidecar(self.path, "lock")
-        self._lock_file = open(lock_path, "a+")
-        try:
-            fcntl.flock(self._lock_file, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            self._lock_file.close()
-            self._lock_file = None
-            raise UserError(f"another mvd process is writing {self.path}; wait for it to finish") from None
+        self._lock_file = hold_exclusive(sidecar(self.path, "lock"), f"another mvd process is writing {self.path}",
+                                         "wait for it to finish")
 
     def _check_existing(self) -> None:
         if self.path.exists() and not is_lerobot_dataset(self.path):
             raise UserError(f"{self.path} exists but is not a LeRobot dataset (no meta/info.json); "
                             "choose another --repo-id or --root")
         if is_lerobot_dataset(self.path):
+            check_metadata(self.path)
             info = read_info(self.path)
             problem = schema_mismatch(info["features"], self.spec.features, info["fps"], self.spec.fps)
             if problem:
@@ -298,17 +352,6 @@ class DatasetWriter:
 # Background writer: the same transactions in a child process.
 
 
-def _die_with_parent() -> None:
-    """Ask Linux to SIGKILL this process when its parent dies (no orphan keeps writing)."""
-    try:
-        import ctypes
-
-        libc = ctypes.CDLL("libc.so.6", use_errno=True)
-        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    except OSError:
-        pass
-
-
 def _quiet_encoders() -> None:
     """SVT-AV1, FFmpeg and datasets print banners for every episode (FFmpeg's muxer straight to
     file descriptor 2, whatever PyAV's log level). The writer reports its failures through its
@@ -331,13 +374,16 @@ def _quiet_encoders() -> None:
 
 
 def _writer_main(spec: DatasetSpec, commit_every: int, inbox, outbox) -> None:
-    _die_with_parent()
+    die_with_parent(signal.SIGKILL)  # no orphan keeps writing
     _quiet_encoders()
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle: it drains us
+    leave_stops_to_parent()  # Ctrl-C and SIGTERM are the parent's to handle: it drains us
     try:
         writer = DatasetWriter(spec, commit_every=commit_every)
     except UserError as e:
         outbox.put(("error", str(e)))
+        return
+    except Exception as e:  # noqa: BLE001 - reported to the parent as one line (our stderr is /dev/null)
+        outbox.put(("error", f"dataset writer failed to open {spec.path}: {type(e).__name__}: {e}"))
         return
     try:
         pending = spooled_files(spool_dir(spec.path))

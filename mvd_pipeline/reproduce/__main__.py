@@ -4,18 +4,18 @@ Runs every Table 1 cell (recipes/table1/*.toml) under a profile (recipes/table1/
 writes results/<profile>/{table1.md, table1.tex, curves_<task>.png, reconstruction_<task>.png,
 summary.json}. Start it again after a crash, a kill or Ctrl-C: finished runs are skipped and the
 others continue from their checkpoints. Exit 0: every run finished; 1: some run failed (see
-summary.json "failed" and each run's logs/); 2: bad input; 130: interrupted.
+summary.json "failed" and each run's logs/); 2: bad input; 130: interrupted (143: by SIGTERM).
 """
 
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 import time
 from pathlib import Path
 
 from mvd_pipeline.errors import UserError
+from mvd_pipeline.signals import interrupted_exit_code, stop_on_sigterm
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -64,10 +64,7 @@ def main(argv: list[str] | None = None) -> int:
                 last[0] = time.monotonic()
                 aggregate(results, all_cells, args.profile)
 
-        def terminate(signum, frame):
-            raise KeyboardInterrupt
-
-        signal.signal(signal.SIGTERM, terminate)
+        stop_on_sigterm()
         orchestrator = Orchestrator(results, cells, jobs=args.jobs, progress=not args.no_progress,
                                     on_finished=refresh)
         console.print(f"reproduce Table 1, profile {args.profile}: {len(cells)} cells, "
@@ -85,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
                           f"{f['log']}")
         console.print(f"outputs in {results}: table1.md, table1.tex, curves_*.png, reconstruction_*.png, summary.json")
         if interrupted:
-            return 130
+            return interrupted_exit_code()
         return 1 if any(o.status == "failed" for o in outcomes) else 0
     except UserError as e:
         print(f"error: {e}", file=sys.stderr)

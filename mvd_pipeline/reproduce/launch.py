@@ -9,17 +9,13 @@ import os
 import signal
 import sys
 
+from mvd_pipeline.signals import die_with_parent
+
 
 def main() -> None:
     parent, args = int(sys.argv[1]), sys.argv[2:]
     if sys.platform.startswith("linux"):
-        try:
-            import ctypes
-
-            PR_SET_PDEATHSIG = 1
-            ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGINT), 0, 0, 0)
-        except (OSError, AttributeError):
-            pass
+        die_with_parent(signal.SIGINT)
         if os.getppid() != parent:  # the orchestrator died before the prctl took effect
             sys.exit(130)
     os.execv(sys.executable, [sys.executable, "-m", "mvd_pipeline.cli", *args])

@@ -11,6 +11,7 @@ half-written one; the newest `keep` are kept.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -21,6 +22,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from mvd_pipeline.errors import UserError
+from mvd_pipeline.locks import hold_exclusive
 
 FORMAT = "mvd-checkpoint/1"
 _PREFIX = "step-"
@@ -109,6 +111,34 @@ def resume_point(run_dir: Path, resume: bool) -> Path | None:
     return previous
 
 
+@contextlib.contextmanager
+def run_folder_lock(run_dir: Path):
+    """Held for the whole of a pretrain or finetune run, so two processes never write one run folder.
+    Under torchrun only rank 0 takes it (every rank of one run shares the folder)."""
+    if os.environ.get("RANK", "0") != "0":
+        yield
+        return
+    run_dir = Path(run_dir)  # the lock sits beside the folder (as a dataset's), so bad input creates no folder
+    handle = hold_exclusive(run_dir.parent / f".{run_dir.name}.mvd-lock", f"run folder {run_dir} is in use by another mvd process",
+                            "wait for it to finish or choose another --out")
+    try:
+        yield
+    finally:
+        handle.close()
+
+
+def stored_recipe(run_dir: Path) -> dict | None:
+    """The recipe (`Recipe.to_dict()`) stored with a run's newest checkpoint; None before its first."""
+    newest = latest_checkpoint(Path(run_dir))
+    if newest is None:
+        return None
+    state = load_checkpoint(newest).state
+    if "recipe" not in state:
+        raise UserError(f"{newest} stores no recipe, so --resume cannot tell what the run was started with; "
+                        "start a new run with another --out")
+    return state["recipe"]
+
+
 def resolve_checkpoint(path: Path | str) -> Path:
     """A checkpoint folder, or a run folder (its newest checkpoint)."""
     path = Path(path)
@@ -137,12 +167,26 @@ def load_checkpoint(path: Path | str) -> Checkpoint:
     return Checkpoint(path=path, state=state, model=model, training=training)
 
 
+def check_resumable(agent, checkpoint: Checkpoint, run: Path) -> None:
+    """A UserError unless `agent` has the checkpoint's method, inputs and every tensor's shape."""
+    theirs, mine = checkpoint.agent_description, agent.describe()
+    keys = ("method", "num_views", "action_dim", "image_size")
+    shapes = {k: tuple(v.shape) for k, v in agent.state_dict().items()}
+    if any(theirs[k] != mine[k] for k in keys) or shapes != {k: tuple(v.shape) for k, v in checkpoint.model.items()}:
+        raise UserError(f"cannot resume {run}: the recipe or dataset gives another model shape than its checkpoint; "
+                        "resume with the same --recipe, --set values and dataset views")
+
+
 def restore_learner(learner, checkpoint: Checkpoint) -> None:
-    """Load weights, optimiser moments and the torch RNG into a learner built with the same shapes."""
+    """Load weights, optimiser moments and the torch RNG into a learner built with the same shapes. The
+    optimisers keep the learner's own settings (lr, eps, decay: a resume with --override applies them)."""
     learner.agent.load_state_dict(checkpoint.model)
     for name, opt in learner.optimizers.items():
         if name in checkpoint.state["optimizers"]:  # a checkpoint from before the decoder had its own starts it fresh
+            settings = [{k: v for k, v in group.items() if k != "params"} for group in opt.param_groups]
             opt.load_state_dict(_join_optimizer(checkpoint.state["optimizers"][name], checkpoint.training))
+            for group, own in zip(opt.param_groups, settings):
+                group.update(own)
     torch.set_rng_state(checkpoint.training["rng/torch"])
 
 

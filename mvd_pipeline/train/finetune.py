@@ -7,7 +7,8 @@ Loop (budgets in environment steps after action repeat, like the paper's curves)
   every finished episode is spooled and appended to the LeRobot dataset by the background writer,
   and appended to the cache, so the sampler sees it at once without decoding anything again ->
   evaluation episodes with the deterministic actor every `eval_every` env steps -> checkpoints at
-  episode ends every `checkpoint_every` env steps; `--resume` continues the env-step counter.
+  episode ends every `checkpoint_every` env steps, every `train.checkpoint_minutes` of wall-clock and on
+  Ctrl-C or SIGTERM; `--resume` continues the env-step counter.
 
 Process layout: the environment and the learner share the main process and alternate (as
 DreamerV2's `train_every`); the dataset writer runs in its own process. On two cores the learner's
@@ -27,18 +28,19 @@ import torch
 from mvd_pipeline.config import Recipe
 from mvd_pipeline.data.collect import dataset_spec_for_env, repo_id_of
 from mvd_pipeline.data.features import image_key
-from mvd_pipeline.data.writer import BackgroundDatasetWriter, is_lerobot_dataset, read_info
+from mvd_pipeline.data.writer import BackgroundDatasetWriter, check_metadata, is_lerobot_dataset, read_info
 from mvd_pipeline.envs import get_task_spec, make_env
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.policies import RandomPolicy
 from mvd_pipeline.progress import StepProgress, console
 from mvd_pipeline.rollout import play_episode
 from mvd_pipeline.train.agent_policy import AgentPolicy
-from mvd_pipeline.train.checkpoint import (agent_from_checkpoint, latest_checkpoint, load_checkpoint,
-                                           restore_learner, resume_point, save_checkpoint)
+from mvd_pipeline.train.checkpoint import (agent_from_checkpoint, check_resumable, latest_checkpoint, load_checkpoint,
+                                           restore_learner, resume_point, run_folder_lock,
+                                           save_checkpoint)
 from mvd_pipeline.train.evaluate import check_task_views, evaluate_agent
 from mvd_pipeline.train.metrics_log import MetricsLog
-from mvd_pipeline.train.pretrain import _check_finite, _progress_info, resolve_device
+from mvd_pipeline.train.pretrain import _check_finite, _progress_info, checkpoint_due, resolve_device
 
 
 @dataclass
@@ -78,7 +80,13 @@ def _start(task: str, out: Path, recipe: Recipe, from_run: Path | None, from_scr
     if source.agent_description["action_dim"] != get_task_spec(task).action_dim:
         raise UserError(f"the checkpoint acts in {source.agent_description['action_dim']} dimensions but task "
                         f"{task!r} has {get_task_spec(task).action_dim}; finetune on the task it was trained for")
-    agent = agent_from_checkpoint(source, device)
+    if previous is not None:  # a resumed run: the model its (stored, or --override) recipe describes
+        described = source.agent_description
+        agent = build_agent(described["method"], described["num_views"], described["action_dim"],
+                            described["image_size"], dataclasses.replace(recipe.agent, device=str(device)))
+        check_resumable(agent, source, out)
+    else:
+        agent = agent_from_checkpoint(source, device)
     learner = Learner(agent)
     restore_learner(learner, source)
     counters = source.state.get("counters", {"env_steps": 0, "episodes": 0, "updates": source.step})
@@ -87,6 +95,13 @@ def _start(task: str, out: Path, recipe: Recipe, from_run: Path | None, from_scr
 
 def finetune(task: str, out: Path, recipe: Recipe, dataset: Path, from_run: Path | None = None,
              from_scratch: bool = False, resume: bool = False, show_progress: bool = True) -> FinetuneResult:
+    """Act in `task`, append episodes to `dataset`, train; into the run folder `out` (held locked)."""
+    with run_folder_lock(Path(out)):
+        return _finetune(task, Path(out), recipe, dataset, from_run, from_scratch, resume, show_progress)
+
+
+def _finetune(task: str, out: Path, recipe: Recipe, dataset: Path, from_run: Path | None, from_scratch: bool,
+              resume: bool, show_progress: bool) -> FinetuneResult:
     from mvd_pipeline.data.cache import EpisodeCache
     from mvd_pipeline.data.sampler import SequenceSampler
 
@@ -95,11 +110,16 @@ def finetune(task: str, out: Path, recipe: Recipe, dataset: Path, from_run: Path
     if ft.env_steps < 1 or ft.train_every < 1:
         raise UserError("finetune.env_steps and finetune.train_every must be at least 1")
     out, dataset = Path(out), Path(dataset)
+    if is_lerobot_dataset(dataset):
+        check_metadata(dataset)  # before any model or simulator starts
     device = resolve_device(train.device)
     if from_scratch or resume:
         torch.manual_seed(train.seed)
     learner, views, counters = _start(task, out, recipe, from_run, from_scratch, resume, device)
     agent = learner.agent
+    # The recipe stored with the checkpoints holds the model actually trained (a --from run's own), so a
+    # resume rebuilds exactly that one.
+    recipe = dataclasses.replace(recipe, method=agent.method, agent=agent.config)
     episode_steps = ft.episode_steps or None
     env = make_env(task, views=views, seed=train.seed, episode_steps=episode_steps)
     # Keep the storage kind (video or PNG images) of an existing dataset; new ones store video.
@@ -111,6 +131,18 @@ def finetune(task: str, out: Path, recipe: Recipe, dataset: Path, from_run: Path
     eval_returns: list[tuple[int, float]] = []
     last = None
     interrupted = False
+    extra = None
+    # What a checkpoint may claim: the env steps and episodes that are in the dataset (an episode in
+    # progress is dropped on a stop), and every update made so far.
+    stored = dict(counters)
+    saved = {"updates": counters["updates"], "at": time.perf_counter()}
+
+    def checkpoint() -> Path:
+        state = {**extra, "counters": {**stored, "updates": counters["updates"]}}
+        path = save_checkpoint(out, counters["updates"], learner, state, keep=train.keep_checkpoints)
+        saved.update(updates=counters["updates"], at=time.perf_counter())
+        return path
+
     try:
         # Prefill: random episodes until the dataset holds some (from scratch on a new dataset).
         with BackgroundDatasetWriter(spec) as writer:
@@ -139,13 +171,15 @@ def finetune(task: str, out: Path, recipe: Recipe, dataset: Path, from_run: Path
                 f"finetune {agent.method}", total=ft.env_steps, start=counters["env_steps"],
                 enabled=show_progress, unit="env step") as bar:
             def after_step() -> None:
-                nonlocal metrics
+                nonlocal metrics, last
                 counters["env_steps"] += 1
                 if counters["env_steps"] % ft.train_every == 0:
                     for _ in range(ft.updates_per_train):
                         metrics = learner.update(sampler.sample())
                         counters["updates"] += 1
                         _check_finite(metrics, counters["updates"], last)
+                    if checkpoint_due(train.checkpoint_minutes, saved["at"]):
+                        last = checkpoint()  # by wall-clock, mid-episode: a kill -9 loses at most this much
                     bar.update(counters["env_steps"], _progress_info(metrics), updates=counters["updates"])
 
             while counters["env_steps"] < ft.env_steps:
@@ -154,6 +188,7 @@ def finetune(task: str, out: Path, recipe: Recipe, dataset: Path, from_run: Path
                 writer.submit(episode)
                 cache.append_episode(episode)
                 counters["episodes"] += 1
+                stored = {**counters}
                 log.write(counters["env_steps"], {"episode_return": episode.episode_return,
                                                   "episode_length": len(episode), **metrics,
                                                   "env_steps_per_s": counters["env_steps"] / (time.perf_counter() - start)})
@@ -170,8 +205,7 @@ def finetune(task: str, out: Path, recipe: Recipe, dataset: Path, from_run: Path
                         unbiased=False)) if len(returns) > 1 else 0.0}, prefix="eval")
                     next_eval += ft.eval_every * max(1, math.ceil((counters["env_steps"] - next_eval + 1) / ft.eval_every))
                 if counters["env_steps"] >= next_checkpoint or done:
-                    last = save_checkpoint(out, counters["updates"], learner, {**extra, "counters": counters},
-                                           keep=train.keep_checkpoints)
+                    last = checkpoint()
                     next_checkpoint += ft.checkpoint_every * max(
                         1, math.ceil((counters["env_steps"] - next_checkpoint + 1) / ft.checkpoint_every))
                 if out_of_time:
@@ -179,7 +213,9 @@ def finetune(task: str, out: Path, recipe: Recipe, dataset: Path, from_run: Path
                                   f"{counters['env_steps']}")
                     break
     except KeyboardInterrupt:
-        interrupted = True  # finished episodes are in the dataset; the newest checkpoint stays
+        interrupted = True  # finished episodes are in the dataset (the writer drained on the way out)
+        if extra is not None and counters["updates"] > saved["updates"]:
+            last = checkpoint()
     finally:
         env.close()
         log.close()

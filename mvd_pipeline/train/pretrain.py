@@ -25,7 +25,8 @@ import torch
 from mvd_pipeline.config import Recipe
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.progress import StepProgress, console
-from mvd_pipeline.train.checkpoint import load_checkpoint, restore_learner, resume_point, save_checkpoint
+from mvd_pipeline.train.checkpoint import (check_resumable, load_checkpoint, restore_learner, resume_point, run_folder_lock,
+                                           save_checkpoint)
 from mvd_pipeline.train.diagnostics import held_out_metrics, reconstruction_figure
 from mvd_pipeline.train.metrics_log import MetricsLog
 from mvd_pipeline.train.probe import PretrainProbe
@@ -128,6 +129,11 @@ def init_distributed(device: torch.device) -> Distributed:
 # ---------------------------------------------------------------------------------------------
 
 
+def checkpoint_due(minutes: float, since: float) -> bool:
+    """True when `minutes` > 0 of wall-clock have passed since `since` (a time.perf_counter())."""
+    return minutes > 0 and time.perf_counter() - since >= 60 * minutes
+
+
 def _check_finite(metrics: dict[str, float], step: int, last_checkpoint: Path | None) -> None:
     for name, value in metrics.items():
         if not math.isfinite(value):
@@ -152,6 +158,13 @@ def _progress_info(metrics: dict[str, float]) -> dict[str, float]:
 
 def pretrain(dataset: str | Path, recipe: Recipe, out: Path, resume: bool = False, root: Path = Path("datasets"),
              show_progress: bool = True) -> PretrainResult:
+    """Train `recipe` on `dataset` into the run folder `out` (held locked for the whole run)."""
+    with run_folder_lock(Path(out)):
+        return _pretrain(dataset, recipe, Path(out), resume, root, show_progress)
+
+
+def _pretrain(dataset: str | Path, recipe: Recipe, out: Path, resume: bool, root: Path,
+              show_progress: bool) -> PretrainResult:
     from mvd_pipeline.data.cache import EpisodeCache, open_dataset, split_episodes
     from mvd_pipeline.data.sampler import SequenceSampler
     from mvd_pipeline.models import Learner, build_agent, get_method
@@ -181,9 +194,8 @@ def pretrain(dataset: str | Path, recipe: Recipe, out: Path, resume: bool = Fals
 
     agent_config = dataclasses.replace(recipe.agent, device=str(device))
     agent = build_agent(recipe.method, len(cache.views), cache.action_dim, cache.image_size, agent_config)
-    if checkpoint is not None and checkpoint.agent_description != agent.describe():
-        raise UserError(f"cannot resume {out}: the recipe or dataset gives another model shape than its checkpoint; "
-                        "resume with the same --recipe, --set values and dataset views")
+    if checkpoint is not None:
+        check_resumable(agent, checkpoint, out)
     learner = Learner(agent)
     learner.gradient_sync = dist.average_gradients
     step = 0
@@ -216,7 +228,7 @@ def pretrain(dataset: str | Path, recipe: Recipe, out: Path, resume: bool = Fals
     try:
         with StepProgress(f"pretrain {recipe.method}", total=train.steps, start=step,
                           enabled=show_progress and dist.main) as bar:
-            started = time.perf_counter()
+            started = saved_at = time.perf_counter()
             out_of_time = False
             final = step >= train.steps  # a resumed run that already finished trains no more
             while not final:
@@ -239,8 +251,10 @@ def pretrain(dataset: str | Path, recipe: Recipe, out: Path, resume: bool = Fals
                     picture = reconstruction_figure(agent, batch, out / "pictures" / f"step-{step:09d}.png",
                                                     list(cache.views))
                     pictures.append(picture)
-                if dist.main and (step % train.checkpoint_every == 0 or final):
+                if dist.main and (step % train.checkpoint_every == 0 or final
+                                  or checkpoint_due(train.checkpoint_minutes, saved_at)):
                     last = save_checkpoint(out, step, learner, extra, keep=train.keep_checkpoints)
+                    saved_at = time.perf_counter()
             if out_of_time and dist.main:
                 console.print(f"pretrain: time limit of {train.max_minutes:g} min reached at step {step}")
         if dist.world > 1:  # prove the ranks applied the same updates

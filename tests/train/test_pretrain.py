@@ -61,7 +61,7 @@ def test_resume_with_another_method_is_refused(pendulum, tmp_path, mvd):
     before = sorted(p.name for p in (run / "checkpoints").iterdir())
     result = mvd("pretrain", "--dataset", str(pendulum), "--method", "mvdreaming", "--steps", "4", "--out", str(run),
                  "--resume", *SMOKE)
-    assert result.returncode == 2 and "dreamer model, not mvdreaming" in result.stderr
+    assert result.returncode == 2 and "started with method = 'dreamer', this command gives 'mvdreaming'" in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1
     assert sorted(p.name for p in (run / "checkpoints").iterdir()) == before
 
@@ -82,8 +82,9 @@ def test_kill_9_then_resume_continues_from_the_last_checkpoint(pendulum, tmp_pat
     proc.wait()
     killed_at = load_checkpoint(run).step  # the newest complete checkpoint survived the kill
     assert killed_at >= 6
-    result = mvd("pretrain", "--dataset", str(pendulum), "--method", "dreamingv2", "--steps", str(killed_at + 2),
-                 "--out", str(run), "--resume", "--set", "train.checkpoint_every=3", *SMOKE)
+    # --resume goes on with the run's own recipe: only the longer budget is given
+    result = mvd("pretrain", "--dataset", str(pendulum), "--steps", str(killed_at + 2), "--out", str(run),
+                 "--resume", "--quiet")
     assert result.returncode == 0, result.stderr
     assert load_checkpoint(run).step == killed_at + 2
 

@@ -1,0 +1,56 @@
+"""SIGTERM ends a run the way Ctrl-C does.
+
+Schedulers and supervisors (SLURM preemption, Kubernetes, `docker stop`, systemd) stop a process with
+SIGTERM, then SIGKILL after a grace period. Every stage already turns Ctrl-C (KeyboardInterrupt) into a
+clean stop: the open episode is finished or dropped, a checkpoint is written, the dataset writer is
+drained. `stop_on_sigterm` makes SIGTERM take that same path; the exit status then says which signal
+it was (130 for SIGINT, 143 for SIGTERM, the shell's 128 + signal number).
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+import threading
+
+_terminated = False
+
+
+def _raise_once(signum, frame) -> None:
+    global _terminated
+    if _terminated:
+        return  # already stopping: let the checkpoint or the dataset commit finish
+    _terminated = True
+    raise KeyboardInterrupt
+
+
+def stop_on_sigterm() -> None:
+    """From now on, the first SIGTERM raises KeyboardInterrupt in the main thread; later ones are ignored."""
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _raise_once)
+
+
+def interrupted_exit_code() -> int:
+    """The exit status of a run that was stopped: 143 after SIGTERM, else 130 (Ctrl-C)."""
+    return 128 + signal.SIGTERM if _terminated else 130
+
+
+def leave_stops_to_parent() -> None:
+    """For a helper process whose parent stops it (the dataset writer): a Ctrl-C or a SIGTERM sent to
+    the whole process group is the parent's to handle, and the parent then drains this process."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+
+
+def die_with_parent(signum: int) -> None:
+    """Ask Linux to send `signum` to this process when its parent dies (kill -9 included), so no helper
+    is left running on its own. Elsewhere a no-op."""
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        import ctypes
+
+        PR_SET_PDEATHSIG = 1
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signum), 0, 0, 0)
+    except (OSError, AttributeError):
+        pass
