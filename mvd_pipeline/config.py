@@ -142,7 +142,7 @@ def _apply(recipe: Recipe, data: dict, source: str) -> None:
                                 f"{', '.join(fields)}")
             if f"{key}.{name}" in OWNED_KEYS and source != "config":
                 raise UserError(f"recipe key {key}.{name} in {source} is set by {OWNED_KEYS[f'{key}.{name}']}; "
-                                "remove it from the recipe")
+                                f"remove it from {source}")
             setattr(target, name, _coerce(item, hints[name], f"{key}.{name}"))
 
 
