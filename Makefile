@@ -11,11 +11,13 @@ export TOKENIZERS_PARALLELISM := false
 DEMO_ROOT ?= datasets
 DEMO_REPO ?= local/demo_reacher_blind
 
-.PHONY: install test demo collect bench bench-learn clean help
+.PHONY: install test test-fast lint demo collect bench bench-learn clean help
 
 help:
 	@echo "make demo    - set up, then collect -> pretrain -> finetune -> eval on a small two-camera default"
 	@echo "make test    - set up, then run the test suite"
+	@echo "make test-fast - the suite without the slow end-to-end tests (the inner loop, ~2 min)"
+	@echo "make lint    - ruff lint and format check"
 	@echo "make collect TASK=pendulum_dual EPISODES=10 REPO=local/NAME - collect a dataset"
 	@echo "make bench   - benchmarks (print figures)"
 
@@ -31,6 +33,13 @@ $(STAMP): pyproject.toml scripts/find_python.sh scripts/install_system_deps.sh
 
 test: $(STAMP)
 	$(PY) -m pytest -q
+
+test-fast: $(STAMP)
+	$(PY) -m pytest -q -m "not slow"
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
 
 DEMO_RUN ?= runs/demo
 # The whole path on a small embedded default (under 2 min on 2 CPU cores), ending in numbers that mean

@@ -17,7 +17,6 @@ import os
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -42,8 +41,13 @@ def _collect_fps(task: str, episodes: int, steps: int, workers: int, root: Path)
     """`collect()` in a fresh process: frames/s over the whole call and once running."""
     script = root / "collect_snippet.py"
     script.write_text(_COLLECT_SNIPPET)
-    out = subprocess.run([sys.executable, str(script), task, str(episodes), str(steps), str(workers), str(root)],
-                         capture_output=True, text=True, env={**os.environ, "HF_HUB_OFFLINE": "1"}, timeout=3600)
+    out = subprocess.run(
+        [sys.executable, str(script), task, str(episodes), str(steps), str(workers), str(root)],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "HF_HUB_OFFLINE": "1"},
+        timeout=3600,
+    )
     if out.returncode != 0:
         raise RuntimeError(out.stderr)
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -72,8 +76,13 @@ print(json.dumps({"psnr": 10 * np.log10(255**2 / mse), "psnr_min": 10 * np.log10
 
 
 def _video_psnr(task: str, root: Path, repo: str, steps: int) -> dict:
-    out = subprocess.run([sys.executable, "-c", _PSNR_SNIPPET, task, str(root), repo, str(steps)],
-                         capture_output=True, text=True, env={**os.environ, "HF_HUB_OFFLINE": "1"}, timeout=3600)
+    out = subprocess.run(
+        [sys.executable, "-c", _PSNR_SNIPPET, task, str(root), repo, str(steps)],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "HF_HUB_OFFLINE": "1"},
+        timeout=3600,
+    )
     if out.returncode != 0:
         raise RuntimeError(out.stderr)
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -88,7 +97,6 @@ def main() -> None:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for task in args.tasks.split(","):
-            t0 = time.time()
             bare = bare_env_steps_per_second(task, args.episodes * args.steps)
             one = _collect_fps(task, args.episodes, args.steps, 1, Path(tmp))
             two = _collect_fps(task, args.episodes, args.steps, 2, Path(tmp))
@@ -96,11 +104,15 @@ def main() -> None:
             rows.append((task, bare, one, two, psnr))
     print(f"\nmvd collect, {args.episodes} episodes x {args.steps} steps, 64x64, video (AV1), random policy")
     print("collect/s: frames/s once running (after start-up); whole: including start-up (s) and the final write")
-    print(f"{'task':16s} {'bare env/s':>10s} {'collect/s':>10s} {'ratio':>6s} {'whole/s':>8s} {'start s':>7s} "
-          f"{'2 workers/s':>11s} {'2w whole/s':>10s} {'PSNR dB':>8s} {'min dB':>7s}")
+    print(
+        f"{'task':16s} {'bare env/s':>10s} {'collect/s':>10s} {'ratio':>6s} {'whole/s':>8s} {'start s':>7s} "
+        f"{'2 workers/s':>11s} {'2w whole/s':>10s} {'PSNR dB':>8s} {'min dB':>7s}"
+    )
     for task, bare, one, two, psnr in rows:
-        print(f"{task:16s} {bare:10.1f} {one['steady']:10.1f} {one['steady'] / bare:6.2f} {one['all']:8.1f} "
-              f"{one['startup']:7.1f} {two['steady']:11.1f} {two['all']:10.1f} {psnr['psnr']:8.2f} {psnr['psnr_min']:7.2f}")
+        print(
+            f"{task:16s} {bare:10.1f} {one['steady']:10.1f} {one['steady'] / bare:6.2f} {one['all']:8.1f} "
+            f"{one['startup']:7.1f} {two['steady']:11.1f} {two['all']:10.1f} {psnr['psnr']:8.2f} {psnr['psnr_min']:7.2f}"
+        )
     print("goal: ratio >= 0.85 (collect frames/s once running over bare env steps/s, 1 worker)")
 
 

@@ -28,9 +28,9 @@ _MARK = "BENCH_ENVS "
 
 def _measure_here(task: str, steps: int, seed: int = 0, size: int = 64) -> dict:
     """Time `steps` random-policy agent steps of `task` in this process."""
-    import mvd_pipeline  # noqa: F401  (MUJOCO_GL before mujoco)
     import numpy as np
 
+    import mvd_pipeline  # noqa: F401  (MUJOCO_GL before mujoco)
     from mvd_pipeline.envs import make_env
 
     t0 = time.perf_counter()

@@ -29,9 +29,9 @@ _MARK = "BENCH_EXPERTS "
 
 
 def _episodes(task: str, policy_name: str, noise: float, episodes: int, episode_steps: int) -> dict:
-    import mvd_pipeline  # noqa: F401  (MUJOCO_GL before mujoco)
     import numpy as np
 
+    import mvd_pipeline  # noqa: F401  (MUJOCO_GL before mujoco)
     from mvd_pipeline.envs import make_env
     from mvd_pipeline.policies import make_policy
 
@@ -82,10 +82,20 @@ def main() -> None:
         group = [t for t in tasks if TASK_SIMULATOR[t] == simulator]
         if not group:
             continue
-        cmd = [sys.executable, __file__, "--worker", ",".join(group), "--episodes", str(args.episodes),
-               "--episode-steps", str(args.episode_steps), "--noise", str(args.noise)]
+        cmd = [
+            sys.executable,
+            __file__,
+            "--worker",
+            ",".join(group),
+            "--episodes",
+            str(args.episodes),
+            "--episode-steps",
+            str(args.episode_steps),
+            "--noise",
+            str(args.noise),
+        ]
         proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
-        found = [json.loads(line[len(_MARK):]) for line in proc.stdout.splitlines() if line.startswith(_MARK)]
+        found = [json.loads(line[len(_MARK) :]) for line in proc.stdout.splitlines() if line.startswith(_MARK)]
         if proc.returncode != 0 or len(found) != len(group):
             sys.exit(f"{simulator} worker failed (rc {proc.returncode}):\n{proc.stderr[-3000:]}")
         rows += found
@@ -95,8 +105,10 @@ def main() -> None:
     print("|---|---|---|---|---|")
     for row in rows:
         r, e, n = row["random"], row["expert"], row["noisy"]
-        print(f"| {row['task']} | {r['mean']:.1f} +- {r['std']:.1f} | {e['mean']:.1f} +- {e['std']:.1f} | "
-              f"{e['success']:.0%} | {n['mean']:.1f} +- {n['std']:.1f} ({n['success']:.0%}) |")
+        print(
+            f"| {row['task']} | {r['mean']:.1f} +- {r['std']:.1f} | {e['mean']:.1f} +- {e['std']:.1f} | "
+            f"{e['success']:.0%} | {n['mean']:.1f} +- {n['std']:.1f} ({n['success']:.0%}) |"
+        )
 
 
 if __name__ == "__main__":

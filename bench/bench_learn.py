@@ -54,14 +54,20 @@ GOALS = {  # the issue's goals, after pretrain + finetune
 
 def run(cmd: list[str], log: Path) -> str:
     """One stage in its own process with one torch thread; its output goes to `log`."""
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
-           "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    env = {
+        **os.environ,
+        "HF_HUB_OFFLINE": "1",
+        "OMP_NUM_THREADS": "1",
+        "MKL_NUM_THREADS": "1",
+        "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
+    }
     log.parent.mkdir(parents=True, exist_ok=True)
     with open(log, "a") as f:
         f.write(f"$ {' '.join(cmd)}\n")
         f.flush()
-        result = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=f, text=True, env=env, stdin=subprocess.DEVNULL,
-                                cwd=REPO)
+        result = subprocess.run(
+            cmd, stdout=subprocess.PIPE, stderr=f, text=True, env=env, stdin=subprocess.DEVNULL, cwd=REPO
+        )
         f.write(result.stdout)
     if result.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)} failed (exit {result.returncode}); see {log}")
@@ -75,10 +81,42 @@ def collect_mixed(task: str, dataset: Path, expert: int, random: int, noise: flo
     if (dataset / "meta" / "info.json").is_file():
         return
     root, repo = dataset.parents[1], f"{dataset.parent.name}/{dataset.name}"
-    run(MVD + ["collect", task, "--policy", "expert", "--noise", str(noise), "--episodes", str(expert),
-               "--root", str(root), "--repo-id", repo, "--quiet"], logs / "collect.log")
-    run(MVD + ["collect", task, "--policy", "random", "--episodes", str(random), "--root", str(root),
-               "--repo-id", repo, "--quiet"], logs / "collect.log")
+    run(
+        MVD
+        + [
+            "collect",
+            task,
+            "--policy",
+            "expert",
+            "--noise",
+            str(noise),
+            "--episodes",
+            str(expert),
+            "--root",
+            str(root),
+            "--repo-id",
+            repo,
+            "--quiet",
+        ],
+        logs / "collect.log",
+    )
+    run(
+        MVD
+        + [
+            "collect",
+            task,
+            "--policy",
+            "random",
+            "--episodes",
+            str(random),
+            "--root",
+            str(root),
+            "--repo-id",
+            repo,
+            "--quiet",
+        ],
+        logs / "collect.log",
+    )
 
 
 def copy_dataset(source: Path, target: Path) -> None:
@@ -93,16 +131,30 @@ def copy_dataset(source: Path, target: Path) -> None:
 
 def evaluate(run_dir: Path, task: str, episodes: int, logs: Path) -> dict:
     path = run_dir / "eval" / "bench.json"
-    run(MVD + ["eval", str(run_dir), "--task", task, "--episodes", str(episodes), "--json", str(path)],
-        logs / "eval.log")
+    run(
+        MVD + ["eval", str(run_dir), "--task", task, "--episodes", str(episodes), "--json", str(path)],
+        logs / "eval.log",
+    )
     return json.loads(path.read_text())["results"][0]
 
 
 def probe(run_dir: Path, dataset: Path, logs: Path) -> dict | None:
     path = run_dir / "probe" / "bench.json"
     try:
-        run(MVD + ["probe", str(run_dir), "--dataset", str(dataset), "--json", str(path),
-                   "--plot", str(run_dir / "probe" / "bench.png")], logs / "probe.log")
+        run(
+            MVD
+            + [
+                "probe",
+                str(run_dir),
+                "--dataset",
+                str(dataset),
+                "--json",
+                str(path),
+                "--plot",
+                str(run_dir / "probe" / "bench.png"),
+            ],
+            logs / "probe.log",
+        )
     except RuntimeError as e:
         print(f"probe failed: {e}", flush=True)
         return None
@@ -128,20 +180,60 @@ def lane_pretrain_finetune(task, method, args, dataset, out) -> dict:
     pre, ft = out / "pretrain", out / "finetune"
     started = time.time()
     common = ["--recipe", args.recipe, "--quiet", "--device", "cpu"]
-    run(MVD + ["pretrain", "--dataset", str(own), "--method", method, "--out", str(pre), *common,
-               "--set", f"train.max_minutes={args.pretrain_minutes}"], logs / "pretrain.log")
+    run(
+        MVD
+        + [
+            "pretrain",
+            "--dataset",
+            str(own),
+            "--method",
+            method,
+            "--out",
+            str(pre),
+            *common,
+            "--set",
+            f"train.max_minutes={args.pretrain_minutes}",
+        ],
+        logs / "pretrain.log",
+    )
     pre_minutes = (time.time() - started) / 60
     pre_eval = evaluate(pre, task, args.episodes, logs)
     started = time.time()
-    run(MVD + ["finetune", "--task", task, "--from", str(pre), "--dataset", str(own), "--out", str(ft), *common,
-               "--set", f"finetune.max_minutes={args.finetune_minutes}"], logs / "finetune.log")
+    run(
+        MVD
+        + [
+            "finetune",
+            "--task",
+            task,
+            "--from",
+            str(pre),
+            "--dataset",
+            str(own),
+            "--out",
+            str(ft),
+            *common,
+            "--set",
+            f"finetune.max_minutes={args.finetune_minutes}",
+        ],
+        logs / "finetune.log",
+    )
     ft_minutes = (time.time() - started) / 60
     ft_eval = evaluate(ft, task, args.episodes, logs)
     return {
-        "pretrain": {"eval": pre_eval, "minutes": pre_minutes, "counters": {"env_steps": 0, **counters(pre)},
-                     "metrics": metrics(pre), "probe": probe(pre, own, logs)},
-        "finetune": {"eval": ft_eval, "minutes": pre_minutes + ft_minutes, "counters": counters(ft),
-                     "metrics": metrics(ft), "probe": probe(ft, own, logs)},
+        "pretrain": {
+            "eval": pre_eval,
+            "minutes": pre_minutes,
+            "counters": {"env_steps": 0, **counters(pre)},
+            "metrics": metrics(pre),
+            "probe": probe(pre, own, logs),
+        },
+        "finetune": {
+            "eval": ft_eval,
+            "minutes": pre_minutes + ft_minutes,
+            "counters": counters(ft),
+            "metrics": metrics(ft),
+            "probe": probe(ft, own, logs),
+        },
     }
 
 
@@ -149,14 +241,39 @@ def lane_scratch(task, method, args, out) -> dict:
     logs = out / "logs"
     dataset = out / "datasets" / "bench" / f"{task}-{method}-scratch"
     started = time.time()
-    run(MVD + ["finetune", "--task", task, "--from-scratch", "--method", method, "--dataset", str(dataset),
-               "--out", str(out / "scratch"), "--recipe", args.recipe, "--quiet", "--device", "cpu",
-               "--set", f"finetune.max_minutes={args.pretrain_minutes + args.finetune_minutes}"],
-        logs / "scratch.log")
+    run(
+        MVD
+        + [
+            "finetune",
+            "--task",
+            task,
+            "--from-scratch",
+            "--method",
+            method,
+            "--dataset",
+            str(dataset),
+            "--out",
+            str(out / "scratch"),
+            "--recipe",
+            args.recipe,
+            "--quiet",
+            "--device",
+            "cpu",
+            "--set",
+            f"finetune.max_minutes={args.pretrain_minutes + args.finetune_minutes}",
+        ],
+        logs / "scratch.log",
+    )
     minutes = (time.time() - started) / 60
     run_dir = out / "scratch"
-    return {"scratch": {"eval": evaluate(run_dir, task, args.episodes, logs), "minutes": minutes,
-                        "counters": counters(run_dir), "metrics": metrics(run_dir)}}
+    return {
+        "scratch": {
+            "eval": evaluate(run_dir, task, args.episodes, logs),
+            "minutes": minutes,
+            "counters": counters(run_dir),
+            "metrics": metrics(run_dir),
+        }
+    }
 
 
 def fmt(mean: float, std: float) -> str:
@@ -192,13 +309,16 @@ def plot(results: dict, baselines: dict, path: Path) -> None:
             # pretrain -> finetune: the pretrained agent's evaluation, then finetune's evaluations
             pre, ft = stages["pretrain"], stages["finetune"]
             t0 = min(r["time"] for r in ft["metrics"]) if ft["metrics"] else 0
-            xs = [pre["minutes"]] + [pre["minutes"] + (r["time"] - t0) / 60 for r in ft["metrics"]
-                                     if r["split"] == "eval" and "return" in r]
+            xs = [pre["minutes"]] + [
+                pre["minutes"] + (r["time"] - t0) / 60 for r in ft["metrics"] if r["split"] == "eval" and "return" in r
+            ]
             ys = [pre["eval"]["mean"]] + [r["return"] for r in ft["metrics"] if r["split"] == "eval" and "return" in r]
             ax.plot(xs, ys, "o-", label=f"{method} pretrain + finetune")
             sc = stages["scratch"]
             s0 = min(r["time"] for r in sc["metrics"]) if sc["metrics"] else 0
-            points = [((r["time"] - s0) / 60, r["return"]) for r in sc["metrics"] if r["split"] == "eval" and "return" in r]
+            points = [
+                ((r["time"] - s0) / 60, r["return"]) for r in sc["metrics"] if r["split"] == "eval" and "return" in r
+            ]
             if points:
                 ax.plot(*zip(*points), "s--", label=f"{method} from scratch")
         for name, style in (("random", ":"), ("expert", "-.")):
@@ -229,16 +349,34 @@ def main() -> None:
     tasks, methods = args.tasks.split(","), args.methods.split(",")
     out = args.out.resolve()
     started = time.time()
-    print(f"learning check: {', '.join(methods)} on {', '.join(tasks)}; pretrain {args.pretrain_minutes:g} min + "
-          f"finetune {args.finetune_minutes:g} min, scratch the same total; {args.jobs} runs at a time; {out}", flush=True)
+    print(
+        f"learning check: {', '.join(methods)} on {', '.join(tasks)}; pretrain {args.pretrain_minutes:g} min + "
+        f"finetune {args.finetune_minutes:g} min, scratch the same total; {args.jobs} runs at a time; {out}",
+        flush=True,
+    )
 
     with ThreadPoolExecutor(args.jobs) as pool:
         datasets = {t: out / t / "datasets" / "bench" / "mixed" for t in tasks}
-        jobs = {t: pool.submit(collect_mixed, t, datasets[t], args.expert_episodes, args.random_episodes,
-                               args.noise, out / t / "logs") for t in tasks}
-        baseline_jobs = {(t, p): pool.submit(lambda t=t, p=p: json.loads(run(
-            [sys.executable, "-c", BASELINE_SNIPPET, t, p, str(args.episodes)], out / t / "logs" / "baselines.log")
-            .strip().splitlines()[-1])) for t in tasks for p in ("random", "expert")}
+        jobs = {
+            t: pool.submit(
+                collect_mixed, t, datasets[t], args.expert_episodes, args.random_episodes, args.noise, out / t / "logs"
+            )
+            for t in tasks
+        }
+        baseline_jobs = {
+            (t, p): pool.submit(
+                lambda t=t, p=p: json.loads(
+                    run(
+                        [sys.executable, "-c", BASELINE_SNIPPET, t, p, str(args.episodes)],
+                        out / t / "logs" / "baselines.log",
+                    )
+                    .strip()
+                    .splitlines()[-1]
+                )
+            )
+            for t in tasks
+            for p in ("random", "expert")
+        }
         for job in jobs.values():
             job.result()
         print(f"datasets collected ({(time.time() - started) / 60:.1f} min)", flush=True)
@@ -250,18 +388,26 @@ def main() -> None:
         results: dict = {t: {m: {} for m in methods} for t in tasks}
         for (t, m, lane), job in lanes.items():
             results[t][m].update(job.result())
-            print(f"{t} {m} {'pretrain + finetune' if lane == 'pf' else 'from scratch'}: done "
-                  f"({(time.time() - started) / 60:.1f} min)", flush=True)
+            print(
+                f"{t} {m} {'pretrain + finetune' if lane == 'pf' else 'from scratch'}: done "
+                f"({(time.time() - started) / 60:.1f} min)",
+                flush=True,
+            )
         baselines = {t: {} for t in tasks}
         for (t, p), job in baseline_jobs.items():
             returns = job.result()
             mean = sum(returns) / len(returns)
-            baselines[t][p] = {"mean": mean, "std": (sum((r - mean) ** 2 for r in returns) / len(returns)) ** 0.5,
-                               "returns": returns}
+            baselines[t][p] = {
+                "mean": mean,
+                "std": (sum((r - mean) ** 2 for r in returns) / len(returns)) ** 0.5,
+                "returns": returns,
+            }
     total = (time.time() - started) / 60
 
-    print(f"\nlearning check ({args.recipe}; {args.episodes} evaluation episodes, the same seeds for every row; "
-          f"{total:.1f} min in all)")
+    print(
+        f"\nlearning check ({args.recipe}; {args.episodes} evaluation episodes, the same seeds for every row; "
+        f"{total:.1f} min in all)"
+    )
     print(f"{'task':14s} {'method':13s} {'stage':9s} {'return':>16s} {'env steps':>9s} {'updates':>8s} {'minutes':>7s}")
     for t in tasks:
         for p in ("random", "expert"):
@@ -271,8 +417,10 @@ def main() -> None:
             for stage in ("pretrain", "finetune", "scratch"):
                 s = results[t][m][stage]
                 c = s["counters"]
-                print(f"{t:14s} {m:13s} {stage:9s} {fmt(s['eval']['mean'], s['eval']['std'])} "
-                      f"{c.get('env_steps', 0):9d} {c.get('updates', 0):8d} {s['minutes']:7.1f}")
+                print(
+                    f"{t:14s} {m:13s} {stage:9s} {fmt(s['eval']['mean'], s['eval']['std'])} "
+                    f"{c.get('env_steps', 0):9d} {c.get('updates', 0):8d} {s['minutes']:7.1f}"
+                )
 
     print("\nprobe R^2 of the true state (ridge on the filtered latent; fit on training episodes, scored on held-out)")
     for t in tasks:
@@ -293,8 +441,10 @@ def main() -> None:
         for m in methods:
             for stage in ("pretrain", "finetune", "scratch"):
                 d = diagnostics(results[t][m][stage], steps)
-                print(f"{t:14s} {m:13s} {stage:9s} " + "  ".join(f"{k} {v:.4g}" for k, v in d.items()
-                                                                   if isinstance(v, float)))
+                print(
+                    f"{t:14s} {m:13s} {stage:9s} "
+                    + "  ".join(f"{k} {v:.4g}" for k, v in d.items() if isinstance(v, float))
+                )
                 results[t][m][stage]["diagnostics"] = d
 
     print("\ngoals (after pretrain + finetune)")
@@ -307,21 +457,33 @@ def main() -> None:
             met = ours - rand >= 100
         else:
             met = ours > rand
-        print(f"{t}: {methods[0]} {ours:.1f} against random {rand:.1f}, expert {expert:.1f}: "
-              f"{GOALS.get(t, 'beats random')}: {'met' if met else 'MISSED'}")
+        print(
+            f"{t}: {methods[0]} {ours:.1f} against random {rand:.1f}, expert {expert:.1f}: "
+            f"{GOALS.get(t, 'beats random')}: {'met' if met else 'MISSED'}"
+        )
         if len(methods) > 1:
             other = results[t][methods[1]]["finetune"]["eval"]["mean"]
-            print(f"{t}: {methods[0]} {ours:.1f} against the stacked baseline {methods[1]} {other:.1f}: "
-                  f"{'not worse' if ours >= other else 'WORSE'}")
+            print(
+                f"{t}: {methods[0]} {ours:.1f} against the stacked baseline {methods[1]} {other:.1f}: "
+                f"{'not worse' if ours >= other else 'WORSE'}"
+            )
 
     plot(results, baselines, out / "curves.png")
     for t in tasks:
         for m in methods:
             for stage in results[t][m].values():
                 stage.pop("metrics", None)
-    (out / "results.json").write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()},
-                                                  "minutes": total, "baselines": baselines, "results": results},
-                                                 indent=1))
+    (out / "results.json").write_text(
+        json.dumps(
+            {
+                "args": {k: str(v) for k, v in vars(args).items()},
+                "minutes": total,
+                "baselines": baselines,
+                "results": results,
+            },
+            indent=1,
+        )
+    )
     print(f"\ncurves {out / 'curves.png'}, results {out / 'results.json'}")
 
 

@@ -48,8 +48,10 @@ if __name__ == "__main__":
 def _dataset(root: Path, name: str, episodes: int, steps: int) -> Path:
     from mvd_pipeline.data.collect import CollectConfig, collect
 
-    return collect(CollectConfig(task="pendulum_dual", episodes=episodes, repo_id=f"bench/{name}", root=root,
-                                 episode_steps=steps), show_progress=False).path
+    return collect(
+        CollectConfig(task="pendulum_dual", episodes=episodes, repo_id=f"bench/{name}", root=root, episode_steps=steps),
+        show_progress=False,
+    ).path
 
 
 def sampler_share(dataset: Path, updates: int = 3) -> dict:
@@ -83,8 +85,12 @@ def pretrain_memory_mb(dataset: Path, out: Path, steps: int) -> dict:
     pages are the reclaimable page cache)."""
     script = out.parent / "rss_snippet.py"
     script.write_text(RSS_SNIPPET)
-    res = subprocess.run([sys.executable, str(script), str(dataset), str(out), str(steps)], capture_output=True,
-                         text=True, env={**os.environ, "HF_HUB_OFFLINE": "1"})
+    res = subprocess.run(
+        [sys.executable, str(script), str(dataset), str(out), str(steps)],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "HF_HUB_OFFLINE": "1"},
+    )
     if res.returncode != 0:
         raise RuntimeError(res.stderr)
     return json.loads(res.stdout.strip().splitlines()[-1])
@@ -108,14 +114,20 @@ def main() -> None:
     slope = (rss_large - rss_small) / ((frames_large - frames_small) / 1000)
     at_1m = rss_large + max(slope, 0.0) * (1_000_000 - frames_large) / 1000
     print("\nsampler share of one training step (base recipe: deter 200, 32x32, batch 16 x 50, 2 views, CPU)")
-    print(f"  sample {share['sample_s'] * 1e3:.1f} ms (prefetch off), update {share['update_s']:.2f} s, "
-          f"share {100 * share['share']:.2f}%   (goal < 5%; with prefetch the sample overlaps the update)")
+    print(
+        f"  sample {share['sample_s'] * 1e3:.1f} ms (prefetch off), update {share['update_s']:.2f} s, "
+        f"share {100 * share['share']:.2f}%   (goal < 5%; with prefetch the sample overlaps the update)"
+    )
     print("peak RSS of pretraining (smoke model, batch 16 x 50, 2 views), a fresh process per dataset")
     for frames, mem in ((frames_small, mem_small), (frames_large, mem_large)):
-        print(f"  {frames:>7d} frames: cache build peak {mem['build_hwm']:6.0f} MB, training peak {mem['VmHWM']:6.0f} MB; "
-              f"at the end anonymous {mem['RssAnon']:5.0f} MB + file-backed {mem['RssFile']:5.0f} MB")
-    print(f"  slope {slope:+.2f} MB per 1k frames -> {at_1m:.0f} MB extrapolated at 1M frames (goal < 4096 MB; "
-          f"the cache for 1M two-view frames is {1e6 * 2 * 3 * 64 * 64 / 2**30:.1f} GiB on disk, not in RAM)")
+        print(
+            f"  {frames:>7d} frames: cache build peak {mem['build_hwm']:6.0f} MB, training peak {mem['VmHWM']:6.0f} MB; "
+            f"at the end anonymous {mem['RssAnon']:5.0f} MB + file-backed {mem['RssFile']:5.0f} MB"
+        )
+    print(
+        f"  slope {slope:+.2f} MB per 1k frames -> {at_1m:.0f} MB extrapolated at 1M frames (goal < 4096 MB; "
+        f"the cache for 1M two-view frames is {1e6 * 2 * 3 * 64 * 64 / 2**30:.1f} GiB on disk, not in RAM)"
+    )
 
 
 if __name__ == "__main__":

@@ -36,8 +36,15 @@ sys.path.insert(0, str(REPO))
 SIZES = ((16, 64), (8, 16))  # (B, T)
 
 
-def sampler_seconds_per_batch(dataset, batch_size: int = 16, seq_len: int = 64, views=None,
-                              image_size: int = 64, device: str = "cpu", batches: int = 20) -> float:
+def sampler_seconds_per_batch(
+    dataset,
+    batch_size: int = 16,
+    seq_len: int = 64,
+    views=None,
+    image_size: int = 64,
+    device: str = "cpu",
+    batches: int = 20,
+) -> float:
     """Seconds for one sampler batch as a training loop sees it (prefetch on, cache built first)."""
     from mvd_pipeline.data.cache import EpisodeCache
     from mvd_pipeline.data.sampler import SequenceSampler, time_one_batch
@@ -87,8 +94,13 @@ print(json.dumps({"first_batch_s": first, "batches_per_s": steady, "shape": shap
 
 
 def _dataloader_rate(path: Path, repo: str, b: int, t: int, batches: int) -> dict:
-    out = subprocess.run([sys.executable, "-c", _DATALOADER, str(path), repo, str(b), str(t), str(batches)],
-                         capture_output=True, text=True, timeout=900, cwd=REPO)
+    out = subprocess.run(
+        [sys.executable, "-c", _DATALOADER, str(path), repo, str(b), str(t), str(batches)],
+        capture_output=True,
+        text=True,
+        timeout=900,
+        cwd=REPO,
+    )
     if out.returncode != 0:
         raise RuntimeError(out.stderr[-3000:])
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -122,8 +134,13 @@ print(json.dumps({"frames": cache.num_frames, "rss_before_mb": before, "rss_afte
 
 
 def _rss(cache_dir: Path, batches: int) -> dict:
-    out = subprocess.run([sys.executable, "-c", _RSS, str(cache_dir), str(batches)], capture_output=True,
-                         text=True, timeout=900, cwd=REPO)
+    out = subprocess.run(
+        [sys.executable, "-c", _RSS, str(cache_dir), str(batches)],
+        capture_output=True,
+        text=True,
+        timeout=900,
+        cwd=REPO,
+    )
     if out.returncode != 0:
         raise RuntimeError(out.stderr[-3000:])
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -139,8 +156,16 @@ def _grow(cache, frames: int) -> tuple[float, int]:
     while cache.num_frames < frames:
         ep = cache.episode(originals[i % len(originals)])
         images = {v: ep["images"][:, j].transpose(0, 2, 3, 1) for j, v in enumerate(cache.views)}
-        cache.append_episode(EpisodeRecord(images=images, state=ep["action"][:, :0], action=ep["action"],
-                                           reward=ep["reward"], done=ep["done"], truncated=ep["truncated"]))
+        cache.append_episode(
+            EpisodeRecord(
+                images=images,
+                state=ep["action"][:, :0],
+                action=ep["action"],
+                reward=ep["reward"],
+                done=ep["done"],
+                truncated=ep["truncated"],
+            )
+        )
         added += len(ep["action"])
         i += 1
     return added / (time.perf_counter() - start), added
@@ -166,12 +191,23 @@ def main() -> None:
         paths = {}
         for video in (True, False):
             name = "video" if video else "png"
-            paths[name] = collect(CollectConfig(task="pendulum_dual", episodes=args.episodes, repo_id=f"bench/{name}",
-                                                root=work, episode_steps=args.steps, video=video, seed=0),
-                                  show_progress=False).path
+            paths[name] = collect(
+                CollectConfig(
+                    task="pendulum_dual",
+                    episodes=args.episodes,
+                    repo_id=f"bench/{name}",
+                    root=work,
+                    episode_steps=args.steps,
+                    video=video,
+                    seed=0,
+                ),
+                show_progress=False,
+            ).path
         frames = args.episodes * args.steps
-        print(f"collected 2 x {frames} frames (pendulum_dual, 2 views, 64x64) in {time.perf_counter() - t0:.0f} s",
-              file=sys.stderr)
+        print(
+            f"collected 2 x {frames} frames (pendulum_dual, 2 views, 64x64) in {time.perf_counter() - t0:.0f} s",
+            file=sys.stderr,
+        )
 
         # cache build time (a fresh cache each time)
         build = {}
@@ -188,10 +224,17 @@ def main() -> None:
             ours = _sampler_rate(cache, b, t)
             ours_sync = _sampler_rate(cache, b, t, seconds=2.0, prefetch=0)
             theirs = _dataloader_rate(paths["video"], "bench/video", b, t, args.dl_batches)
-            rows.append({"B": b, "T": t, "sampler_batches_per_s": ours, "sampler_no_prefetch_batches_per_s": ours_sync,
-                         "dataloader_batches_per_s": theirs["batches_per_s"],
-                         "dataloader_first_batch_s": theirs["first_batch_s"],
-                         "speedup": ours / theirs["batches_per_s"]})
+            rows.append(
+                {
+                    "B": b,
+                    "T": t,
+                    "sampler_batches_per_s": ours,
+                    "sampler_no_prefetch_batches_per_s": ours_sync,
+                    "dataloader_batches_per_s": theirs["batches_per_s"],
+                    "dataloader_first_batch_s": theirs["first_batch_s"],
+                    "speedup": ours / theirs["batches_per_s"],
+                }
+            )
         results["throughput"] = rows
 
         # memory: two cache sizes, each sampled in a fresh process
@@ -202,9 +245,13 @@ def main() -> None:
         slope = (big["peak_rss_mb"] - small["peak_rss_mb"]) / max(big["frames"] - small["frames"], 1)
         at_1m = big["peak_rss_mb"] + max(slope, 0.0) * (1_000_000 - big["frames"])
         frame_bytes = 2 * 3 * 64 * 64
-        results["memory"] = {"small": small, "big": big, "mb_per_1k_frames": slope * 1000,
-                             "extrapolated_peak_rss_mb_at_1M_frames": at_1m,
-                             "cache_on_disk_gb_at_1M_frames": 1_000_000 * (frame_bytes + 4 * 1 + 6) / 1e9}
+        results["memory"] = {
+            "small": small,
+            "big": big,
+            "mb_per_1k_frames": slope * 1000,
+            "extrapolated_peak_rss_mb_at_1M_frames": at_1m,
+            "cache_on_disk_gb_at_1M_frames": 1_000_000 * (frame_bytes + 4 * 1 + 6) / 1e9,
+        }
         results["append_frames_per_s"] = append_fps
     finally:
         shutil.rmtree(work, ignore_errors=True)
@@ -212,26 +259,38 @@ def main() -> None:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=2))
 
-    print("\nSequence sampler vs DataLoader(LeRobotDataset, delta_timestamps), pendulum_dual 2 views 64x64, "
-          f"AV1 video, {os.cpu_count()} CPU cores")
-    print(f"{'B':>3} {'T':>4} | {'sampler b/s':>11} {'(no prefetch)':>13} | {'DataLoader b/s':>14} "
-          f"{'its 1st batch':>13} | {'speed-up':>8}")
+    print(
+        "\nSequence sampler vs DataLoader(LeRobotDataset, delta_timestamps), pendulum_dual 2 views 64x64, "
+        f"AV1 video, {os.cpu_count()} CPU cores"
+    )
+    print(
+        f"{'B':>3} {'T':>4} | {'sampler b/s':>11} {'(no prefetch)':>13} | {'DataLoader b/s':>14} "
+        f"{'its 1st batch':>13} | {'speed-up':>8}"
+    )
     for r in results["throughput"]:
-        print(f"{r['B']:>3} {r['T']:>4} | {r['sampler_batches_per_s']:>11.1f} {r['sampler_no_prefetch_batches_per_s']:>13.1f} | "
-              f"{r['dataloader_batches_per_s']:>14.3f} {r['dataloader_first_batch_s']:>12.1f}s | "
-              f"{r['speedup']:>7.0f}x")
+        print(
+            f"{r['B']:>3} {r['T']:>4} | {r['sampler_batches_per_s']:>11.1f} {r['sampler_no_prefetch_batches_per_s']:>13.1f} | "
+            f"{r['dataloader_batches_per_s']:>14.3f} {r['dataloader_first_batch_s']:>12.1f}s | "
+            f"{r['speedup']:>7.0f}x"
+        )
     m = results["memory"]
-    print(f"\nPeak RSS while sampling B=16, T=64 (fresh process, {args.rss_batches} batches; "
-          "'before' is the process after importing torch and opening the cache)")
+    print(
+        f"\nPeak RSS while sampling B=16, T=64 (fresh process, {args.rss_batches} batches; "
+        "'before' is the process after importing torch and opening the cache)"
+    )
     print(f"{'cache frames':>12} | {'RSS before':>10} {'peak RSS':>9}")
     for key in ("small", "big"):
         print(f"{m[key]['frames']:>12} | {m[key]['rss_before_mb']:>8.0f}MB {m[key]['peak_rss_mb']:>7.0f}MB")
-    print(f"slope {m['mb_per_1k_frames']:.3f} MB per 1k frames -> extrapolated peak RSS at 1M frames: "
-          f"{m['extrapolated_peak_rss_mb_at_1M_frames']:.0f} MB (cache on disk: "
-          f"{m['cache_on_disk_gb_at_1M_frames']:.1f} GB)")
-    print("\nCache build (decode once through lerobot), per 1k frames: " +
-          ", ".join(f"{k} {v:.2f}s" for k, v in results["build_s_per_1k_frames"].items()) +
-          f"; append_episode: {results['append_frames_per_s']:.0f} frames/s")
+    print(
+        f"slope {m['mb_per_1k_frames']:.3f} MB per 1k frames -> extrapolated peak RSS at 1M frames: "
+        f"{m['extrapolated_peak_rss_mb_at_1M_frames']:.0f} MB (cache on disk: "
+        f"{m['cache_on_disk_gb_at_1M_frames']:.1f} GB)"
+    )
+    print(
+        "\nCache build (decode once through lerobot), per 1k frames: "
+        + ", ".join(f"{k} {v:.2f}s" for k, v in results["build_s_per_1k_frames"].items())
+        + f"; append_episode: {results['append_frames_per_s']:.0f} frames/s"
+    )
 
 
 if __name__ == "__main__":

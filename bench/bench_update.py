@@ -43,7 +43,9 @@ def bench_config(quick: bool):
     from mvd_pipeline.models import AgentConfig, BehaviorConfig, WorldModelConfig
 
     if quick:
-        wm = WorldModelConfig(deter=32, hidden=32, stoch=8, classes=8, cnn_depth=4, mlp_units=32, mlp_layers=1, contrastive_dim=16)
+        wm = WorldModelConfig(
+            deter=32, hidden=32, stoch=8, classes=8, cnn_depth=4, mlp_units=32, mlp_layers=1, contrastive_dim=16
+        )
         bh = BehaviorConfig(horizon=3, mlp_units=32, mlp_layers=1)
         return AgentConfig(world_model=wm, behavior=bh), dict(batch=4, seq=8, image=16)
     wm = WorldModelConfig(deter=512, hidden=512, stoch=32, classes=32, cnn_depth=32, mlp_units=512, mlp_layers=2)
@@ -153,7 +155,12 @@ def main() -> None:
     parser.add_argument("--all", action="store_true", help="all 48 combinations")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--repeats", type=int, default=2, help="timed updates per combination (best is shown)")
-    parser.add_argument("--max-load", type=float, default=0.0, help="wait (up to 10 min) until the 1-min load average is below this before each combination")
+    parser.add_argument(
+        "--max-load",
+        type=float,
+        default=0.0,
+        help="wait (up to 10 min) until the 1-min load average is below this before each combination",
+    )
     parser.add_argument("--only", default="", help="comma-separated methods to keep")
     parser.add_argument("--out", default="bench/out/bench_update.json")
     parser.add_argument("--one", default="", help=argparse.SUPPRESS)  # internal: one combination as JSON
@@ -166,11 +173,15 @@ def main() -> None:
     if args.only:
         keep = set(args.only.split(","))
         rows = [r for r in rows if r["method"] in keep]
-    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    env = dict(
+        os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]) + os.pathsep + os.environ.get("PYTHONPATH", "")
+    )
     results = []
     header = f"{'method':<13} {'V':>2} {'prec':<5} {'compile':<7} {'total s':>8} {'WM s':>7} {'AC s':>7} {'vs ref':>7} {'cpu/thr s':>9} {'RSS GB':>7} {'warmup s':>9} {'load':>5}"
     print(f"device={args.device} threads={os.cpu_count()} repeats={args.repeats} quick={args.quick}")
-    print(f"reference NM512/dreamerv3-torch (1 view, fp32): {REFERENCE['total']} s = WM {REFERENCE['wm']} + AC {REFERENCE['ac']}, {REFERENCE['rss_gb']} GB")
+    print(
+        f"reference NM512/dreamerv3-torch (1 view, fp32): {REFERENCE['total']} s = WM {REFERENCE['wm']} + AC {REFERENCE['ac']}, {REFERENCE['rss_gb']} GB"
+    )
     print(header)
     print("-" * len(header))
     for spec in rows:
@@ -178,10 +189,14 @@ def main() -> None:
         deadline = time.time() + 600
         while args.max_load and os.getloadavg()[0] > args.max_load and time.time() < deadline:
             time.sleep(5)
-        proc = subprocess.run([sys.executable, __file__, "--one", json.dumps(spec)], env=env, capture_output=True, text=True)
+        proc = subprocess.run(
+            [sys.executable, __file__, "--one", json.dumps(spec)], env=env, capture_output=True, text=True
+        )
         line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
         if proc.returncode != 0 or not line:
-            print(f"{spec['method']:<13} {spec['views']:>2} failed: {proc.stderr.strip().splitlines()[-1:]}", flush=True)
+            print(
+                f"{spec['method']:<13} {spec['views']:>2} failed: {proc.stderr.strip().splitlines()[-1:]}", flush=True
+            )
             continue
         r = json.loads(line[0][7:])
         results.append(r)

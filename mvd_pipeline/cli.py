@@ -5,9 +5,9 @@ from __future__ import annotations
 import functools
 import shlex
 import sys
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 
@@ -15,8 +15,12 @@ from mvd_pipeline import __version__
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.signals import interrupted_exit_code, stop_on_sigterm
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
-                  help="mvd-pipeline: multi-camera LeRobot datasets and Multi-View Dreaming world models.")
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    help="mvd-pipeline: multi-camera LeRobot datasets and Multi-View Dreaming world models.",
+)
 
 
 def _one_line_errors(command):
@@ -43,42 +47,74 @@ def _one_line_errors(command):
 def collect(
     task: Annotated[str, typer.Argument(help="Task name, e.g. pendulum_dual, reacher_blind, lift.")],
     episodes: Annotated[int, typer.Option(help="Episodes to add to the dataset.")] = 10,
-    repo_id: Annotated[Optional[str], typer.Option(help="Dataset id USER/NAME, stored at ROOT/USER/NAME "
-                                                   "[default: local/TASK].")] = None,
+    repo_id: Annotated[
+        str | None, typer.Option(help="Dataset id USER/NAME, stored at ROOT/USER/NAME [default: local/TASK].")
+    ] = None,
     root: Annotated[Path, typer.Option(help="Datasets root (LeRobot home layout).")] = Path("datasets"),
-    policy: Annotated[str, typer.Option(help="Behaviour policy: random, expert (scripted, from the simulator's "
-                                        "state), or a run/checkpoint folder (its actor, sampling).")] = "random",
-    noise: Annotated[float, typer.Option(help="Gaussian action noise std added to the expert's or the trained "
-                                         "actor's actions (clipped to [-1, 1]).")] = 0.0,
+    policy: Annotated[
+        str,
+        typer.Option(
+            help="Behaviour policy: random, expert (scripted, from the simulator's "
+            "state), or a run/checkpoint folder (its actor, sampling)."
+        ),
+    ] = "random",
+    noise: Annotated[
+        float,
+        typer.Option(
+            help="Gaussian action noise std added to the expert's or the trained actor's actions (clipped to [-1, 1])."
+        ),
+    ] = 0.0,
     workers: Annotated[int, typer.Option(help="Collect in this many processes, then merge.")] = 1,
     seed: Annotated[int, typer.Option(help="Episode i is played with seed SEED + i.")] = 0,
     video: Annotated[bool, typer.Option("--video/--no-video", help="Store images as mp4 video or PNG.")] = True,
-    episode_steps: Annotated[Optional[int], typer.Option(help="Cap on agent steps per episode.")] = None,
-    views: Annotated[Optional[str], typer.Option(help="Comma-separated cameras (default: the task's).")] = None,
+    episode_steps: Annotated[int | None, typer.Option(help="Cap on agent steps per episode.")] = None,
+    views: Annotated[str | None, typer.Option(help="Comma-separated cameras (default: the task's).")] = None,
     size: Annotated[int, typer.Option(help="Image height = width in pixels.")] = 64,
-    action_repeat: Annotated[Optional[int], typer.Option(help="Simulator steps per agent step.")] = None,
+    action_repeat: Annotated[int | None, typer.Option(help="Simulator steps per agent step.")] = None,
     quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
 ):
     """Record simulator episodes into a LeRobot v3 dataset (appends to an existing one)."""
-    from mvd_pipeline.data.collect import CollectConfig, collect as run_collect
+    from mvd_pipeline.data.collect import CollectConfig
+    from mvd_pipeline.data.collect import collect as run_collect
     from mvd_pipeline.data.hub import append_provenance
 
-    cfg = CollectConfig(task=task, episodes=episodes, repo_id=repo_id or f"local/{task}", root=root, policy=policy,
-                        noise=noise, workers=workers, seed=seed, video=video, episode_steps=episode_steps,
-                        size=size, action_repeat=action_repeat,
-                        views=views.split(",") if views else None)
+    cfg = CollectConfig(
+        task=task,
+        episodes=episodes,
+        repo_id=repo_id or f"local/{task}",
+        root=root,
+        policy=policy,
+        noise=noise,
+        workers=workers,
+        seed=seed,
+        video=video,
+        episode_steps=episode_steps,
+        size=size,
+        action_repeat=action_repeat,
+        views=views.split(",") if views else None,
+    )
     result = run_collect(cfg, show_progress=not quiet)
     if result.episodes_added:
-        append_provenance(result.path, {
-            "command": shlex.join(["mvd", *sys.argv[1:]]), "task": task, "policy": policy, "noise": noise,
-            "seed": seed, "episodes_added": result.episodes_added, "version": __version__,
-            "date": datetime.now(timezone.utc).isoformat(timespec="seconds")})
-    typer.echo(f"{result.path}: {result.total_episodes} episodes (+{result.episodes_added}), "
-               f"{result.frames} new frames at {result.frames_per_second:.1f} frames/s, "
-               f"mean return {result.mean_return:.1f}")
+        append_provenance(
+            result.path,
+            {
+                "command": shlex.join(["mvd", *sys.argv[1:]]),
+                "task": task,
+                "policy": policy,
+                "noise": noise,
+                "seed": seed,
+                "episodes_added": result.episodes_added,
+                "version": __version__,
+                "date": datetime.now(UTC).isoformat(timespec="seconds"),
+            },
+        )
+    typer.echo(
+        f"{result.path}: {result.total_episodes} episodes (+{result.episodes_added}), "
+        f"{result.frames} new frames at {result.frames_per_second:.1f} frames/s, "
+        f"mean return {result.mean_return:.1f}"
+    )
     if result.interrupted:
-        typer.echo("interrupted: the episode in progress was dropped; run the same command to continue",
-                   err=True)
+        typer.echo("interrupted: the episode in progress was dropped; run the same command to continue", err=True)
         raise typer.Exit(code=interrupted_exit_code())
 
 
@@ -107,16 +143,25 @@ def pull(
     typer.echo(pull_dataset(repo_id, root))
 
 
-def _recipe(recipe: Optional[str], method: Optional[str], overrides: list[str], resume_run: Optional[Path] = None,
-            override: bool = False, **flags):
+def _recipe(
+    recipe: str | None,
+    method: str | None,
+    overrides: list[str],
+    resume_run: Path | None = None,
+    override: bool = False,
+    **flags,
+):
     """The recipe file, then --set overrides, then the dedicated flags (the most specific wins). A resumed
     run (`resume_run`, once it has a checkpoint) goes on with the recipe it was started with; what this
     command adds is laid over that one and must agree with it unless `override`."""
     from mvd_pipeline.config import Recipe, load_recipe, resume_recipe
     from mvd_pipeline.train.checkpoint import stored_recipe
 
-    extra = [f"{key}={value!r}" if isinstance(value, str) else f"{key}={str(value).lower()}"
-             for key, value in flags.items() if value is not None]
+    extra = [
+        f"{key}={value!r}" if isinstance(value, str) else f"{key}={str(value).lower()}"
+        for key, value in flags.items()
+        if value is not None
+    ]
     stored = stored_recipe(resume_run) if resume_run is not None else None
     if stored is not None:
         if recipe is None and not method and not overrides and not extra:
@@ -131,14 +176,24 @@ def _recipe(recipe: Optional[str], method: Optional[str], overrides: list[str], 
     return loaded
 
 
-RecipeOption = Annotated[Optional[str], typer.Option(help="Recipe name in recipes/ or a TOML path [default: base; "
-                                                     "with --resume, the run's own].")]
-OverrideOption = Annotated[bool, typer.Option(help="With --resume: apply --recipe/--set values that differ from "
-                                              "the run's own recipe (otherwise refused).")]
+RecipeOption = Annotated[
+    str | None,
+    typer.Option(help="Recipe name in recipes/ or a TOML path [default: base; with --resume, the run's own]."),
+]
+OverrideOption = Annotated[
+    bool,
+    typer.Option(
+        help="With --resume: apply --recipe/--set values that differ from the run's own recipe (otherwise refused)."
+    ),
+]
 
 
-SetOption = Annotated[Optional[list[str]], typer.Option("--set", help="Override a recipe value: section.key=value "
-                                                         "(repeatable), e.g. --set world_model.deter=512.")]
+SetOption = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--set", help="Override a recipe value: section.key=value (repeatable), e.g. --set world_model.deter=512."
+    ),
+]
 
 
 @app.command()
@@ -146,13 +201,13 @@ SetOption = Annotated[Optional[list[str]], typer.Option("--set", help="Override 
 def pretrain(
     dataset: Annotated[str, typer.Option(help="Dataset folder, or a Hub repo id USER/NAME (pulled into --root).")],
     out: Annotated[Path, typer.Option(help="Run folder: checkpoints, metrics.jsonl, tensorboard/, pictures/.")],
-    method: Annotated[Optional[str], typer.Option(help="One of the six methods [default: the recipe's].")] = None,
+    method: Annotated[str | None, typer.Option(help="One of the six methods [default: the recipe's].")] = None,
     recipe: RecipeOption = None,
-    steps: Annotated[Optional[int], typer.Option(help="Total gradient updates (train.steps).")] = None,
+    steps: Annotated[int | None, typer.Option(help="Total gradient updates (train.steps).")] = None,
     resume: Annotated[bool, typer.Option(help="Continue the run in --out from its newest checkpoint.")] = False,
-    device: Annotated[Optional[str], typer.Option(help="auto, cpu or cuda (train.device).")] = None,
-    seed: Annotated[Optional[int], typer.Option(help="train.seed")] = None,
-    views: Annotated[Optional[str], typer.Option(help="Comma-separated cameras of the dataset to use.")] = None,
+    device: Annotated[str | None, typer.Option(help="auto, cpu or cuda (train.device).")] = None,
+    seed: Annotated[int | None, typer.Option(help="train.seed")] = None,
+    views: Annotated[str | None, typer.Option(help="Comma-separated cameras of the dataset to use.")] = None,
     root: Annotated[Path, typer.Option(help="Datasets root for Hub ids.")] = Path("datasets"),
     overrides: SetOption = None,
     override: OverrideOption = False,
@@ -161,8 +216,14 @@ def pretrain(
     """Pretrain a world model (and actor-critic) offline on a LeRobot dataset."""
     from mvd_pipeline.train.pretrain import pretrain as run_pretrain
 
-    loaded = _recipe(recipe, method, overrides or [], out if resume else None, override,
-                     **{"train.steps": steps, "train.device": device, "train.seed": seed, "train.views": views})
+    loaded = _recipe(
+        recipe,
+        method,
+        overrides or [],
+        out if resume else None,
+        override,
+        **{"train.steps": steps, "train.device": device, "train.seed": seed, "train.views": views},
+    )
     result = run_pretrain(dataset, loaded, out, resume=resume, root=root, show_progress=not quiet)
     typer.echo(f"run {result.run_dir}: step {result.step}, checkpoint {result.checkpoint}")
     typer.echo(f"metrics {result.metrics}" + (f", pictures {result.pictures[-1]}" if result.pictures else ""))
@@ -177,15 +238,19 @@ def finetune(
     task: Annotated[str, typer.Option(help="Task to act in, e.g. pendulum_dual.")],
     dataset: Annotated[Path, typer.Option(help="Dataset folder ROOT/USER/NAME that fresh episodes are appended to.")],
     out: Annotated[Path, typer.Option(help="Run folder for checkpoints and metrics.")],
-    from_run: Annotated[Optional[Path], typer.Option("--from", help="A pretrained run (or checkpoint) to start from.")] = None,
-    from_scratch: Annotated[bool, typer.Option(help="Start from a fresh model (needs --method or the recipe's).")] = False,
-    method: Annotated[Optional[str], typer.Option(help="Method, with --from-scratch.")] = None,
-    env_steps: Annotated[Optional[int], typer.Option(help="Budget in environment steps (finetune.env_steps).")] = None,
+    from_run: Annotated[
+        Path | None, typer.Option("--from", help="A pretrained run (or checkpoint) to start from.")
+    ] = None,
+    from_scratch: Annotated[
+        bool, typer.Option(help="Start from a fresh model (needs --method or the recipe's).")
+    ] = False,
+    method: Annotated[str | None, typer.Option(help="Method, with --from-scratch.")] = None,
+    env_steps: Annotated[int | None, typer.Option(help="Budget in environment steps (finetune.env_steps).")] = None,
     recipe: RecipeOption = None,
-    episode_steps: Annotated[Optional[int], typer.Option(help="Cap on agent steps per episode.")] = None,
+    episode_steps: Annotated[int | None, typer.Option(help="Cap on agent steps per episode.")] = None,
     resume: Annotated[bool, typer.Option(help="Continue the run in --out (same env-step counter).")] = False,
-    device: Annotated[Optional[str], typer.Option(help="auto, cpu or cuda.")] = None,
-    seed: Annotated[Optional[int], typer.Option(help="train.seed")] = None,
+    device: Annotated[str | None, typer.Option(help="auto, cpu or cuda.")] = None,
+    seed: Annotated[int | None, typer.Option(help="train.seed")] = None,
     overrides: SetOption = None,
     override: OverrideOption = False,
     quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
@@ -193,13 +258,26 @@ def finetune(
     """Train online: act with the actor, append episodes to the dataset, learn in imagination."""
     from mvd_pipeline.train.finetune import finetune as run_finetune
 
-    loaded = _recipe(recipe, method, overrides or [], out if resume else None, override,
-                     **{"finetune.env_steps": env_steps, "train.device": device, "train.seed": seed,
-                        "finetune.episode_steps": episode_steps})
-    result = run_finetune(task, out, loaded, dataset, from_run=from_run, from_scratch=from_scratch, resume=resume,
-                          show_progress=not quiet)
-    typer.echo(f"run {result.run_dir}: {result.env_steps} env steps, {result.episodes} episodes appended to "
-               f"{result.dataset}; checkpoint {result.checkpoint}")
+    loaded = _recipe(
+        recipe,
+        method,
+        overrides or [],
+        out if resume else None,
+        override,
+        **{
+            "finetune.env_steps": env_steps,
+            "train.device": device,
+            "train.seed": seed,
+            "finetune.episode_steps": episode_steps,
+        },
+    )
+    result = run_finetune(
+        task, out, loaded, dataset, from_run=from_run, from_scratch=from_scratch, resume=resume, show_progress=not quiet
+    )
+    typer.echo(
+        f"run {result.run_dir}: {result.env_steps} env steps, {result.episodes} episodes appended to "
+        f"{result.dataset}; checkpoint {result.checkpoint}"
+    )
     if result.eval_returns:
         step, value = result.eval_returns[-1]
         typer.echo(f"evaluation return {value:.1f} at env step {step}")
@@ -214,23 +292,32 @@ def evaluate(
     run: Annotated[Path, typer.Argument(help="A run folder (its newest checkpoint) or a checkpoint folder.")],
     task: Annotated[str, typer.Option(help="Task to evaluate on.")],
     episodes: Annotated[int, typer.Option(help="Evaluation episodes (deterministic actor).")] = 10,
-    views: Annotated[Optional[str], typer.Option(help="Cameras the agent may use (a subset of the model's).")] = None,
-    video: Annotated[Optional[Path], typer.Option(help="Write an mp4 of the first episode here.")] = None,
+    views: Annotated[str | None, typer.Option(help="Cameras the agent may use (a subset of the model's).")] = None,
+    video: Annotated[Path | None, typer.Option(help="Write an mp4 of the first episode here.")] = None,
     drop_each_view: Annotated[bool, typer.Option(help="Also evaluate with each camera left out in turn.")] = False,
-    episode_steps: Annotated[Optional[int], typer.Option(help="Cap on agent steps per episode.")] = None,
-    json_out: Annotated[Optional[Path], typer.Option("--json", help="Summary path [default: RUN/eval/<views>.json].")] = None,
+    episode_steps: Annotated[int | None, typer.Option(help="Cap on agent steps per episode.")] = None,
+    json_out: Annotated[
+        Path | None, typer.Option("--json", help="Summary path [default: RUN/eval/<views>.json].")
+    ] = None,
     device: Annotated[str, typer.Option(help="cpu or cuda.")] = "cpu",
-    probe: Annotated[bool, typer.Option("--probe/--no-probe", help="Also fit a linear probe of the true state across "
-                                        "the evaluation episodes (probe_r2 in the JSON; needs 2+ episodes).")] = True,
-    baselines: Annotated[Optional[str], typer.Option(help="Also play these reference policies on the same seeds, "
-                                                     "e.g. random,expert.")] = None,
+    probe: Annotated[
+        bool,
+        typer.Option(
+            "--probe/--no-probe",
+            help="Also fit a linear probe of the true state across "
+            "the evaluation episodes (probe_r2 in the JSON; needs 2+ episodes).",
+        ),
+    ] = True,
+    baselines: Annotated[
+        str | None, typer.Option(help="Also play these reference policies on the same seeds, e.g. random,expert.")
+    ] = None,
 ):
     """Evaluate a trained agent: mean +- std return, a JSON summary, a video, missing-camera study."""
     import numpy as np
 
-    from mvd_pipeline.train.evaluate import baseline_returns, evaluate as run_eval, write_json_atomic
-
     from mvd_pipeline.policies import POLICIES
+    from mvd_pipeline.train.evaluate import baseline_returns, write_json_atomic
+    from mvd_pipeline.train.evaluate import evaluate as run_eval
 
     present = views.split(",") if views else None
     baseline_names = [b for b in (baselines or "").split(",") if b]
@@ -242,25 +329,42 @@ def evaluate(
         for dropped in results[0].views:
             keep = [v for v in results[0].views if v != dropped]
             if keep:
-                results.append(run_eval(run, task, episodes, keep, None, episode_steps=episode_steps, device=device,
-                                        probe=probe))
+                results.append(
+                    run_eval(run, task, episodes, keep, None, episode_steps=episode_steps, device=device, probe=probe)
+                )
     run_dir = run if (Path(run) / "checkpoints").is_dir() else Path(results[0].checkpoint).parents[1]
     summary = {"task": task, "results": [r.to_dict() for r in results], "baselines": {}}
     for name in baseline_names:
-        returns = baseline_returns(task, name, episodes, episode_steps=episode_steps, views=results[0].views,
-                                   action_repeat=results[0].action_repeat)
-        summary["baselines"][name] = {"returns": returns, "mean": float(np.mean(returns)), "std": float(np.std(returns))}
+        returns = baseline_returns(
+            task,
+            name,
+            episodes,
+            episode_steps=episode_steps,
+            views=results[0].views,
+            action_repeat=results[0].action_repeat,
+        )
+        summary["baselines"][name] = {
+            "returns": returns,
+            "mean": float(np.mean(returns)),
+            "std": float(np.std(returns)),
+        }
     name = "all" if present is None else "+".join(present)
     path = write_json_atomic(json_out or Path(run_dir) / "eval" / f"{task}-{name}.json", summary)
     for r in results:
-        typer.echo(f"{r.method} on {task}, views {','.join(r.present):24s} return {r.mean:8.1f} +- {r.std:6.1f} "
-                   f"over {len(r.returns)} episodes")
+        typer.echo(
+            f"{r.method} on {task}, views {','.join(r.present):24s} return {r.mean:8.1f} +- {r.std:6.1f} "
+            f"over {len(r.returns)} episodes"
+        )
         if r.probe_r2:
-            typer.echo("  state probe R^2: " + ", ".join(f"{k} {'n/a' if v is None else f'{v:.3f}'}"
-                                                         for k, v in r.probe_r2.items()))
+            typer.echo(
+                "  state probe R^2: "
+                + ", ".join(f"{k} {'n/a' if v is None else f'{v:.3f}'}" for k, v in r.probe_r2.items())
+            )
     for name, b in summary["baselines"].items():
-        typer.echo(f"{name + ' policy':12s} on {task}, same seeds {'':17s} return {b['mean']:8.1f} +- {b['std']:6.1f} "
-                   f"over {len(b['returns'])} episodes")
+        typer.echo(
+            f"{name + ' policy':12s} on {task}, same seeds {'':17s} return {b['mean']:8.1f} +- {b['std']:6.1f} "
+            f"over {len(b['returns'])} episodes"
+        )
     if probe and results[0].probe_r2 is None:
         typer.echo(f"state probe {results[0].probe_note}")
     if results[0].video:
@@ -273,10 +377,18 @@ def evaluate(
 def probe(
     run: Annotated[Path, typer.Argument(help="A run folder (its newest checkpoint) or a checkpoint folder.")],
     dataset: Annotated[str, typer.Option(help="Dataset folder or Hub repo id USER/NAME with observation.state.")],
-    episodes: Annotated[Optional[int], typer.Option(help="Use at most N episodes in all (fit + scored, in the "
-                                                     "split's proportion) [default: every episode].")] = None,
-    json_out: Annotated[Optional[Path], typer.Option("--json", help="JSON path [default: RUN/probe/<dataset>.json].")] = None,
-    plot_out: Annotated[Optional[Path], typer.Option("--plot", help="PNG path [default: RUN/probe/<dataset>.png].")] = None,
+    episodes: Annotated[
+        int | None,
+        typer.Option(
+            help="Use at most N episodes in all (fit + scored, in the split's proportion) [default: every episode]."
+        ),
+    ] = None,
+    json_out: Annotated[
+        Path | None, typer.Option("--json", help="JSON path [default: RUN/probe/<dataset>.json].")
+    ] = None,
+    plot_out: Annotated[
+        Path | None, typer.Option("--plot", help="PNG path [default: RUN/probe/<dataset>.png].")
+    ] = None,
     root: Annotated[Path, typer.Option(help="Datasets root for Hub ids.")] = Path("datasets"),
     device: Annotated[str, typer.Option(help="cpu or cuda.")] = "cpu",
     quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
@@ -284,8 +396,16 @@ def probe(
     """Linear probe of the true state from the model's filtered latent, all cameras and each alone."""
     from mvd_pipeline.train.probe import probe_run
 
-    report = probe_run(run, dataset, root=root, episodes=episodes, json_out=json_out, plot_out=plot_out,
-                       device=device, show_progress=not quiet)
+    report = probe_run(
+        run,
+        dataset,
+        root=root,
+        episodes=episodes,
+        json_out=json_out,
+        plot_out=plot_out,
+        device=device,
+        show_progress=not quiet,
+    )
     typer.echo(report.table)
     typer.echo(f"summary {report.json_path}\nfigure {report.plot_path}")
 
@@ -294,7 +414,7 @@ def probe(
 @_one_line_errors
 def plot(
     run: Annotated[Path, typer.Argument(help="A run folder with metrics.jsonl.")],
-    out: Annotated[Optional[Path], typer.Option(help="PNG path [default: RUN/curves.png].")] = None,
+    out: Annotated[Path | None, typer.Option(help="PNG path [default: RUN/curves.png].")] = None,
 ):
     """Draw a run's learning curves (losses, NCE accuracy, returns) from its metrics.jsonl."""
     from mvd_pipeline.train.plots import plot_run
@@ -309,8 +429,10 @@ def tasks():
     from mvd_pipeline.envs import TASKS
 
     for spec in TASKS.values():
-        typer.echo(f"{spec.name:16s} views={','.join(spec.default_views):22s} (all: {','.join(spec.views)}) "
-                   f"action={spec.action_dim} fps={spec.fps():g}  {spec.description}")
+        typer.echo(
+            f"{spec.name:16s} views={','.join(spec.default_views):22s} (all: {','.join(spec.views)}) "
+            f"action={spec.action_dim} fps={spec.fps():g}  {spec.description}"
+        )
 
 
 def main() -> None:  # pragma: no cover - console entry

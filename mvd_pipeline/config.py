@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from mvd_pipeline.errors import UserError
-from mvd_pipeline.models.config import AgentConfig, BehaviorConfig, WorldModelConfig
+from mvd_pipeline.models.config import AgentConfig
 
 RECIPE_DIR = Path(__file__).resolve().parents[1] / "recipes"
 # Keys a recipe may carry for other readers: `extends` (the loader), `[reproduce]` (the Table 1
@@ -81,15 +81,20 @@ class Recipe:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, data: dict) -> "Recipe":
+    def from_dict(cls, data: dict) -> Recipe:
         recipe = cls()
         _apply(recipe, _sections_of(data), source="config")
         return recipe
 
 
 def _section_targets(recipe: Recipe) -> dict[str, object]:
-    return {"train": recipe.train, "finetune": recipe.finetune, "agent": recipe.agent,
-            "world_model": recipe.agent.world_model, "behavior": recipe.agent.behavior}
+    return {
+        "train": recipe.train,
+        "finetune": recipe.finetune,
+        "agent": recipe.agent,
+        "world_model": recipe.agent.world_model,
+        "behavior": recipe.agent.behavior,
+    }
 
 
 def _sections_of(data: dict) -> dict:
@@ -107,7 +112,9 @@ def _coerce(value, annotation, where: str):
     kind = {"int": int, "float": float, "bool": bool, "str": str}.get(str(annotation), annotation)
     if kind is float and isinstance(value, int) and not isinstance(value, bool):
         return float(value)
-    if kind in (int, float, bool, str) and not (isinstance(value, kind) and not (kind is int and isinstance(value, bool))):
+    if kind in (int, float, bool, str) and not (
+        isinstance(value, kind) and not (kind is int and isinstance(value, bool))
+    ):
         raise UserError(f"recipe value {where} = {value!r} should be of type {kind.__name__}")
     return value
 
@@ -138,11 +145,14 @@ def _apply(recipe: Recipe, data: dict, source: str) -> None:
         hints = typing.get_type_hints(type(target))
         for name, item in value.items():
             if name not in fields:
-                raise UserError(f"unknown recipe key {key}.{name} in {source}; known keys in [{key}]: "
-                                f"{', '.join(fields)}")
+                raise UserError(
+                    f"unknown recipe key {key}.{name} in {source}; known keys in [{key}]: {', '.join(fields)}"
+                )
             if f"{key}.{name}" in OWNED_KEYS and source != "config":
-                raise UserError(f"recipe key {key}.{name} in {source} is set by {OWNED_KEYS[f'{key}.{name}']}; "
-                                f"remove it from {source}")
+                raise UserError(
+                    f"recipe key {key}.{name} in {source} is set by {OWNED_KEYS[f'{key}.{name}']}; "
+                    f"remove it from {source}"
+                )
             setattr(target, name, _coerce(item, hints[name], f"{key}.{name}"))
 
 
@@ -182,8 +192,9 @@ def parse_override(text: str) -> tuple[str, str, object]:
     return section, key, value
 
 
-def load_recipe(name: str | Path | None = None, overrides: list[str] | tuple[str, ...] = (),
-                base: Recipe | None = None) -> Recipe:
+def load_recipe(
+    name: str | Path | None = None, overrides: list[str] | tuple[str, ...] = (), base: Recipe | None = None
+) -> Recipe:
     """Defaults (or a copy of `base`), then the recipe file chain (base first), then `section.key=value`
     overrides."""
     recipe = Recipe() if base is None else Recipe.from_dict(base.to_dict())
@@ -222,9 +233,14 @@ def resume_recipe(stored: dict, requested: Recipe | None, override: bool, run: P
     changed = [k for k in before if before[k] != after[k] and k not in RESUME_FREE_KEYS and k not in OWNED_KEYS]
     if changed and not override:
         key = changed[0]
-        more = f" (and {len(changed) - 1} more: {', '.join(changed[1:4])}{', ...' if len(changed) > 4 else ''})" \
-            if len(changed) > 1 else ""
-        raise UserError(f"cannot resume {run} with other settings: it was started with {key} = {before[key]!r}, "
-                        f"this command gives {after[key]!r}{more}; drop the --recipe/--set values that differ "
-                        "(a resumed run uses its own recipe), or pass --override to apply them")
+        more = (
+            f" (and {len(changed) - 1} more: {', '.join(changed[1:4])}{', ...' if len(changed) > 4 else ''})"
+            if len(changed) > 1
+            else ""
+        )
+        raise UserError(
+            f"cannot resume {run} with other settings: it was started with {key} = {before[key]!r}, "
+            f"this command gives {after[key]!r}{more}; drop the --recipe/--set values that differ "
+            "(a resumed run uses its own recipe), or pass --override to apply them"
+        )
     return requested

@@ -86,13 +86,17 @@ def check_policy(name: str, task: str, views: list[str] | tuple[str, ...], size:
     if not isinstance(noise, (int, float)) or not math.isfinite(noise) or noise < 0:
         raise UserError(f"--noise must be a standard deviation >= 0 (in action units, e.g. 0.3), not {noise}")
     if name == "random" and noise > 0:
-        raise UserError("--noise does not apply to the random policy (its actions are already uniform noise); "
-                        "use --policy expert --noise SIGMA, or drop --noise")
+        raise UserError(
+            "--noise does not apply to the random policy (its actions are already uniform noise); "
+            "use --policy expert --noise SIGMA, or drop --noise"
+        )
     if name in POLICIES:
         return None
     if not Path(name).exists():
-        raise UserError(f"unknown policy {name!r} (not a policy name, and no such folder); use one of: "
-                        f"{', '.join(sorted(POLICIES))}, or a run or checkpoint folder of `mvd pretrain`/`finetune`")
+        raise UserError(
+            f"unknown policy {name!r} (not a policy name, and no such folder); use one of: "
+            f"{', '.join(sorted(POLICIES))}, or a run or checkpoint folder of `mvd pretrain`/`finetune`"
+        )
     from mvd_pipeline.envs import get_task_spec
     from mvd_pipeline.train.checkpoint import load_checkpoint
 
@@ -101,15 +105,21 @@ def check_policy(name: str, task: str, views: list[str] | tuple[str, ...], size:
     model_views = list(checkpoint.state["dataset"]["views"])
     spec = get_task_spec(task)
     if any(v not in spec.views for v in model_views) or agent["action_dim"] != spec.action_dim:
-        raise UserError(f"checkpoint {checkpoint.path} was trained on cameras {', '.join(model_views)} with "
-                        f"{agent['action_dim']} action dims; task {task!r} has cameras {', '.join(spec.views)} and "
-                        f"{spec.action_dim}: collect on the task the model was trained for")
+        raise UserError(
+            f"checkpoint {checkpoint.path} was trained on cameras {', '.join(model_views)} with "
+            f"{agent['action_dim']} action dims; task {task!r} has cameras {', '.join(spec.views)} and "
+            f"{spec.action_dim}: collect on the task the model was trained for"
+        )
     if any(v not in views for v in model_views):
-        raise UserError(f"checkpoint {checkpoint.path} sees cameras {', '.join(model_views)}, but this dataset "
-                        f"records {', '.join(views)}; pass --views {','.join(model_views)} (or a superset)")
+        raise UserError(
+            f"checkpoint {checkpoint.path} sees cameras {', '.join(model_views)}, but this dataset "
+            f"records {', '.join(views)}; pass --views {','.join(model_views)} (or a superset)"
+        )
     if agent["image_size"] != size:
-        raise UserError(f"checkpoint {checkpoint.path} was trained on {agent['image_size']}px images, not {size}px; "
-                        f"pass --size {agent['image_size']}")
+        raise UserError(
+            f"checkpoint {checkpoint.path} was trained on {agent['image_size']}px images, not {size}px; "
+            f"pass --size {agent['image_size']}"
+        )
     return checkpoint
 
 
@@ -122,8 +132,9 @@ def make_policy(name: str, env: MultiViewEnv, noise: float = 0.0) -> Policy:
         agent = agent_from_checkpoint(checkpoint, "cpu")
         agent.eval()
         # Sampling, like finetuning's data; its own noise term feeds the executed action back to the model.
-        return SeededTorchPolicy(AgentPolicy(agent, list(checkpoint.state["dataset"]["views"]), deterministic=False,
-                                             exploration_noise=noise))
+        return SeededTorchPolicy(
+            AgentPolicy(agent, list(checkpoint.state["dataset"]["views"]), deterministic=False, exploration_noise=noise)
+        )
     policy = POLICIES[name](env)
     return NoisyPolicy(policy, env, noise) if noise > 0 else policy
 

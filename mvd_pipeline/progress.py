@@ -17,10 +17,17 @@ class EpisodeProgress:
 
     def __init__(self, description: str, total: int, enabled: bool = True):
         self._progress = Progress(
-            TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-            TextColumn("episodes"), TextColumn("{task.fields[fps]:>7.1f} frames/s"),
-            TextColumn("return {task.fields[mean_return]}"), TimeElapsedColumn(),
-            console=console, disable=not enabled, transient=False)
+            TextColumn("[bold]{task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("episodes"),
+            TextColumn("{task.fields[fps]:>7.1f} frames/s"),
+            TextColumn("return {task.fields[mean_return]}"),
+            TimeElapsedColumn(),
+            console=console,
+            disable=not enabled,
+            transient=False,
+        )
         self._task = self._progress.add_task(description, total=total, fps=0.0, mean_return="-")
         self._start = time.perf_counter()
         self._started = False
@@ -35,10 +42,9 @@ class EpisodeProgress:
     def update(self, episodes: int, frames: int, returns: list[float]) -> None:
         elapsed = max(time.perf_counter() - self._start, 1e-9)
         mean = sum(returns) / len(returns) if returns else math.nan
-        self._progress.update(self._task, completed=episodes, fps=frames / elapsed,
-                              mean_return=f"{mean:.1f}")
+        self._progress.update(self._task, completed=episodes, fps=frames / elapsed, mean_return=f"{mean:.1f}")
 
-    def __enter__(self) -> "EpisodeProgress":
+    def __enter__(self) -> EpisodeProgress:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -50,9 +56,16 @@ class StepProgress:
 
     def __init__(self, description: str, total: int, start: int = 0, enabled: bool = True, unit: str = "step"):
         self._progress = Progress(
-            TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn(unit + "s"),
-            TextColumn("{task.fields[rate]:>6.2f} upd/s"), TextColumn("{task.fields[info]}"), TimeElapsedColumn(),
-            console=console, disable=not enabled)
+            TextColumn("[bold]{task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn(unit + "s"),
+            TextColumn("{task.fields[rate]:>6.2f} upd/s"),
+            TextColumn("{task.fields[info]}"),
+            TimeElapsedColumn(),
+            console=console,
+            disable=not enabled,
+        )
         self._task = self._progress.add_task(description, total=total, completed=start, rate=0.0, info="")
         self._start_step = start
         self._start = time.perf_counter()
@@ -63,7 +76,7 @@ class StepProgress:
         text = "  ".join(f"{k} {v:.3g}" for k, v in (info or {}).items())
         self._progress.update(self._task, completed=step, rate=done / elapsed, info=text)
 
-    def __enter__(self) -> "StepProgress":
+    def __enter__(self) -> StepProgress:
         self._progress.start()
         return self
 

@@ -9,8 +9,9 @@ from mvd_pipeline.envs.base import MultiViewEnv
 from mvd_pipeline.policies import Policy
 
 
-def play_episode(env: MultiViewEnv, policy: Policy, seed: int,
-                 after_step: Callable[[], None] | None = None) -> EpisodeRecord:
+def play_episode(
+    env: MultiViewEnv, policy: Policy, seed: int, after_step: Callable[[], None] | None = None
+) -> EpisodeRecord:
     """One episode from `reset(seed)` until the env ends it (terminated or truncated).
 
     after_step: called after every environment step (finetune trains there, mid-episode).

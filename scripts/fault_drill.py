@@ -25,13 +25,28 @@ ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "MUJOCO_GL": os.environ.get("MUJOCO_
 
 
 def mvd(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "mvd_pipeline.cli", *args], cwd=REPO, env=ENV, capture_output=True,
-                          text=True, stdin=subprocess.DEVNULL, timeout=600)
+    return subprocess.run(
+        [sys.executable, "-m", "mvd_pipeline.cli", *args],
+        cwd=REPO,
+        env=ENV,
+        capture_output=True,
+        text=True,
+        stdin=subprocess.DEVNULL,
+        timeout=600,
+    )
 
 
 def start(*args: str, module: str = "mvd_pipeline.cli") -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", module, *args], cwd=REPO, env=ENV, start_new_session=True,
-                            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(
+        [sys.executable, "-m", module, *args],
+        cwd=REPO,
+        env=ENV,
+        start_new_session=True,
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
 
 
 def wait_until(condition, proc, timeout=300) -> None:
@@ -113,43 +128,101 @@ def main() -> None:
 
 def drill(work: Path) -> None:
     base = work / "d" / "base"
-    made = mvd("collect", "pendulum_dual", "--episodes", "3", "--episode-steps", str(STEPS), "--root", str(work),
-               "--repo-id", "d/base", "--no-video", "--quiet")
+    made = mvd(
+        "collect",
+        "pendulum_dual",
+        "--episodes",
+        "3",
+        "--episode-steps",
+        str(STEPS),
+        "--root",
+        str(work),
+        "--repo-id",
+        "d/base",
+        "--no-video",
+        "--quiet",
+    )
     if made.returncode != 0:
         raise SystemExit(made.stderr)
     print(f"fault drill in {work} (pendulum_dual, {STEPS}-step episodes, smoke recipe)\n")
 
     # SIGTERM to collect's whole process group (SLURM, systemd): the writer child gets it too.
     path = work / "d" / "sig"
-    proc = start("collect", "pendulum_dual", "--episodes", "500", "--episode-steps", str(STEPS), "--root",
-                 str(work), "--repo-id", "d/sig", "--no-video", "--quiet")
+    proc = start(
+        "collect",
+        "pendulum_dual",
+        "--episodes",
+        "500",
+        "--episode-steps",
+        str(STEPS),
+        "--root",
+        str(work),
+        "--repo-id",
+        "d/sig",
+        "--no-video",
+        "--quiet",
+    )
     wait_until(lambda: finished_episodes(path) >= 2, proc)
     finished = finished_episodes(path)
     code, stderr, orphans = stop(proc, signal.SIGTERM, group=True)
     stored = info(path)["total_episodes"]
     frames = info(path)["total_frames"]
-    report("SIGTERM to collect (process group)",
-           f"exit {code}; {stored} episodes stored of {finished} finished before the signal "
-           f"({frames} frames = {STEPS} x {frames // STEPS}: the episode in progress dropped)" + extras(stderr, orphans))
+    report(
+        "SIGTERM to collect (process group)",
+        f"exit {code}; {stored} episodes stored of {finished} finished before the signal "
+        f"({frames} frames = {STEPS} x {frames // STEPS}: the episode in progress dropped)" + extras(stderr, orphans),
+    )
 
     # SIGTERM to pretrain (kill PID, docker stop), and a second process on its run folder meanwhile.
     run = work / "runs" / "pre"
-    proc = start("pretrain", "--dataset", str(base), "--method", "dreamer", "--steps", "100000", "--out", str(run),
-                 "--set", "train.checkpoint_every=100000", "--set", "train.log_every=1", *SMOKE)
+    proc = start(
+        "pretrain",
+        "--dataset",
+        str(base),
+        "--method",
+        "dreamer",
+        "--steps",
+        "100000",
+        "--out",
+        str(run),
+        "--set",
+        "train.checkpoint_every=100000",
+        "--set",
+        "train.log_every=1",
+        *SMOKE,
+    )
     wait_until(lambda: len(rows(run)) >= 5, proc)
     second = mvd("pretrain", "--dataset", str(base), "--method", "dreamer", "--out", str(run), "--resume", *SMOKE)
     report("second pretrain on the same --out", f"exit {second.returncode}: {second.stderr.strip()}")
     code, stderr, orphans = stop(proc, signal.SIGTERM, group=False)
     logged = max(r["step"] for r in rows(run) if r["split"] == "train")
     saved = json.loads(checkpoints(run)[-1].read_text())["step"]
-    report("SIGTERM to pretrain", f"exit {code}; checkpoint at update {saved}, last logged {logged}: "
-           f"{max(0, logged - saved)} updates lost" + extras(stderr, orphans))
+    report(
+        "SIGTERM to pretrain",
+        f"exit {code}; checkpoint at update {saved}, last logged {logged}: "
+        f"{max(0, logged - saved)} updates lost" + extras(stderr, orphans),
+    )
 
     # kill -9 (no chance to save): the wall-clock checkpoints bound the loss.
     run = work / "runs" / "nine"
-    proc = start("pretrain", "--dataset", str(base), "--method", "dreamer", "--steps", "100000", "--out", str(run),
-                 "--set", "train.checkpoint_every=100000", "--set", "train.log_every=1",
-                 "--set", "train.checkpoint_minutes=0.05", *SMOKE)
+    proc = start(
+        "pretrain",
+        "--dataset",
+        str(base),
+        "--method",
+        "dreamer",
+        "--steps",
+        "100000",
+        "--out",
+        str(run),
+        "--set",
+        "train.checkpoint_every=100000",
+        "--set",
+        "train.log_every=1",
+        "--set",
+        "train.checkpoint_minutes=0.05",
+        *SMOKE,
+    )
     wait_until(lambda: len(checkpoints(run)) >= 2, proc)
     time.sleep(2.0)
     stop(proc, signal.SIGKILL, group=True)
@@ -157,64 +230,140 @@ def drill(work: Path) -> None:
     newest = checkpoints(run)[-1]
     saved = json.loads(newest.read_text())["step"]
     age = time.time() - newest.stat().st_mtime
-    report("kill -9 to pretrain, checkpoint_minutes 0.05",
-           f"newest checkpoint at update {saved}, last logged {logged}: {logged - saved} updates lost "
-           f"(the checkpoint was {age:.1f} s old; the bound is 3 s plus one update)")
-    resumed = mvd("pretrain", "--dataset", str(base), "--out", str(run), "--resume", "--steps", str(saved + 2),
-                  "--quiet")
-    report("  ... then --resume (no recipe given)", f"exit {resumed.returncode}; the run's own recipe, "
-           f"to update {saved + 2}" if resumed.returncode == 0 else f"exit {resumed.returncode}: {resumed.stderr.strip()}")
+    report(
+        "kill -9 to pretrain, checkpoint_minutes 0.05",
+        f"newest checkpoint at update {saved}, last logged {logged}: {logged - saved} updates lost "
+        f"(the checkpoint was {age:.1f} s old; the bound is 3 s plus one update)",
+    )
+    resumed = mvd(
+        "pretrain", "--dataset", str(base), "--out", str(run), "--resume", "--steps", str(saved + 2), "--quiet"
+    )
+    report(
+        "  ... then --resume (no recipe given)",
+        f"exit {resumed.returncode}; the run's own recipe, to update {saved + 2}"
+        if resumed.returncode == 0
+        else f"exit {resumed.returncode}: {resumed.stderr.strip()}",
+    )
 
     # SIGTERM to finetune's process group: the episode in progress dropped, a checkpoint of the rest.
     dataset, run = work / "d" / "ft", work / "runs" / "ft"
     shutil.copytree(base, dataset)
-    proc = start("finetune", "--task", "pendulum_dual", "--dataset", str(dataset), "--out", str(run), "--from-scratch",
-                 "--method", "dreamer", "--env-steps", "100000", "--episode-steps", str(STEPS),
-                 "--set", "finetune.checkpoint_every=100000", "--set", "finetune.eval_every=100000",
-                 "--set", "finetune.train_every=5", *SMOKE)
+    proc = start(
+        "finetune",
+        "--task",
+        "pendulum_dual",
+        "--dataset",
+        str(dataset),
+        "--out",
+        str(run),
+        "--from-scratch",
+        "--method",
+        "dreamer",
+        "--env-steps",
+        "100000",
+        "--episode-steps",
+        str(STEPS),
+        "--set",
+        "finetune.checkpoint_every=100000",
+        "--set",
+        "finetune.eval_every=100000",
+        "--set",
+        "finetune.train_every=5",
+        *SMOKE,
+    )
     wait_until(lambda: len(rows(run)) >= 2, proc)
     code, stderr, orphans = stop(proc, signal.SIGTERM, group=True)
     counters = json.loads(checkpoints(run)[-1].read_text())["counters"]
-    report("SIGTERM to finetune (process group)",
-           f"exit {code}; checkpoint after {counters['updates']} updates claims {counters['episodes']} episodes "
-           f"({counters['env_steps']} env steps); dataset holds 3 + {info(dataset)['total_episodes'] - 3}"
-           + extras(stderr, orphans))
+    report(
+        "SIGTERM to finetune (process group)",
+        f"exit {code}; checkpoint after {counters['updates']} updates claims {counters['episodes']} episodes "
+        f"({counters['env_steps']} env steps); dataset holds 3 + {info(dataset)['total_episodes'] - 3}"
+        + extras(stderr, orphans),
+    )
 
     # SIGTERM to the orchestrator: it stops its stages, which checkpoint.
     results = work / "results"
-    proc = start("--profile", "smoke", "--jobs", "1", "--results", str(results), "--no-progress", "--cells",
-                 "pendulum_dual_dreamer", module="mvd_pipeline.reproduce")
+    proc = start(
+        "--profile",
+        "smoke",
+        "--jobs",
+        "1",
+        "--results",
+        str(results),
+        "--no-progress",
+        "--cells",
+        "pendulum_dual_dreamer",
+        module="mvd_pipeline.reproduce",
+    )
     wait_until(lambda: any(len(rows(p.parent)) >= 2 for p in results.rglob("pretrain/metrics.jsonl")), proc)
     code, stderr, orphans = stop(proc, signal.SIGTERM, group=False)
     pre = next(results.rglob("pretrain/metrics.jsonl")).parent
-    report("SIGTERM to reproduce", f"exit {code}; its pretrain stage left {len(checkpoints(pre))} checkpoint(s)"
-           + extras(stderr, orphans))
+    report(
+        "SIGTERM to reproduce",
+        f"exit {code}; its pretrain stage left {len(checkpoints(pre))} checkpoint(s)" + extras(stderr, orphans),
+    )
 
     # Damaged metadata: one line, exit 2, nothing changed.
-    for name, damage in (("meta/info.json", lambda f: f.write_text("{not json")),
-                         ("meta/stats.json", lambda f: f.write_text('{"action": ')),
-                         ("meta/tasks.parquet", lambda f: f.write_bytes(f.read_bytes()[:40]))):
+    for name, damage in (
+        ("meta/info.json", lambda f: f.write_text("{not json")),
+        ("meta/stats.json", lambda f: f.write_text('{"action": ')),
+        ("meta/tasks.parquet", lambda f: f.write_bytes(f.read_bytes()[:40])),
+    ):
         broken = work / "d" / "broken"
         shutil.rmtree(broken, ignore_errors=True)
         shutil.copytree(base, broken)
         damage(broken / name)
         before = digest(broken)
-        for stage, argv in (("collect", ["collect", "pendulum_dual", "--episodes", "1", "--root", str(work),
-                                         "--repo-id", "d/broken", "--no-video", "--quiet"]),
-                            ("pretrain", ["pretrain", "--dataset", str(broken), "--out", str(work / "runs" / "x"),
-                                          *SMOKE]),
-                            ("push", ["push", str(broken), "--repo-id", "d/broken"])):
+        for stage, argv in (
+            (
+                "collect",
+                [
+                    "collect",
+                    "pendulum_dual",
+                    "--episodes",
+                    "1",
+                    "--root",
+                    str(work),
+                    "--repo-id",
+                    "d/broken",
+                    "--no-video",
+                    "--quiet",
+                ],
+            ),
+            ("pretrain", ["pretrain", "--dataset", str(broken), "--out", str(work / "runs" / "x"), *SMOKE]),
+            ("push", ["push", str(broken), "--repo-id", "d/broken"]),
+        ):
             result = mvd(*argv)
             lines = result.stderr.strip().splitlines()
-            report(f"{name} damaged, {stage}", f"exit {result.returncode}, {len(lines)} line(s), dataset "
-                   f"{'unchanged' if digest(broken) == before else 'CHANGED'}: {lines[-1] if lines else ''}"[:400])
+            report(
+                f"{name} damaged, {stage}",
+                f"exit {result.returncode}, {len(lines)} line(s), dataset "
+                f"{'unchanged' if digest(broken) == before else 'CHANGED'}: {lines[-1] if lines else ''}"[:400],
+            )
 
     # Settings that would be silently ignored, and a resume with other settings.
-    result = mvd("pretrain", "--dataset", str(base), "--out", str(work / "runs" / "y"), "--set",
-                 "world_model.latent='gaussian'", *SMOKE)
+    result = mvd(
+        "pretrain",
+        "--dataset",
+        str(base),
+        "--out",
+        str(work / "runs" / "y"),
+        "--set",
+        "world_model.latent='gaussian'",
+        *SMOKE,
+    )
     report("--set world_model.latent=...", f"exit {result.returncode}: {result.stderr.strip()}")
-    result = mvd("pretrain", "--dataset", str(base), "--out", str(work / "runs" / "nine"), "--resume",
-                 "--set", "world_model.lr=1e-3", "--quiet")
+    result = mvd(
+        "pretrain",
+        "--dataset",
+        str(base),
+        "--out",
+        str(work / "runs" / "nine"),
+        "--resume",
+        "--set",
+        "world_model.lr=1e-3",
+        "--quiet",
+    )
     report("--resume with another --set", f"exit {result.returncode}: {result.stderr.strip()}")
 
 

@@ -12,12 +12,23 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 REPO = Path(__file__).resolve().parents[1]
 
 
-def run_mvd(*args: str, timeout: float = 600, env: dict | None = None, cwd: Path | None = None,
-            ) -> subprocess.CompletedProcess:
+def run_mvd(
+    *args: str,
+    timeout: float = 600,
+    env: dict | None = None,
+    cwd: Path | None = None,
+) -> subprocess.CompletedProcess:
     """Run the real `mvd` command line in a fresh process (as a user would)."""
     full_env = {**os.environ, "HF_HUB_OFFLINE": "1", **(env or {})}
-    return subprocess.run([sys.executable, "-m", "mvd_pipeline.cli", *args], capture_output=True, text=True,
-                          timeout=timeout, env=full_env, cwd=cwd or REPO, stdin=subprocess.DEVNULL)
+    return subprocess.run(
+        [sys.executable, "-m", "mvd_pipeline.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=full_env,
+        cwd=cwd or REPO,
+        stdin=subprocess.DEVNULL,
+    )
 
 
 @pytest.fixture

@@ -13,11 +13,13 @@ import time
 from pathlib import Path
 
 import pytest
-
 from conftest import REPO, one_line_error
+
 from mvd_pipeline.data.collect import CollectConfig, collect
 from mvd_pipeline.data.writer import read_info, spool_dir, spooled_files
 from mvd_pipeline.train.checkpoint import list_checkpoints, load_checkpoint
+
+pytestmark = pytest.mark.slow  # real processes signalled, killed and locked out
 
 SMOKE = ["--recipe", "smoke", "--device", "cpu", "--quiet"]
 STEPS = 30  # agent steps per episode in these tests
@@ -26,8 +28,10 @@ STEPS = 30  # agent steps per episode in these tests
 @pytest.fixture(scope="module")
 def pendulum(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("faults")
-    return collect(CollectConfig(task="pendulum_dual", episodes=3, repo_id="t/pend", root=root, episode_steps=STEPS,
-                                 video=False), show_progress=False).path
+    return collect(
+        CollectConfig(task="pendulum_dual", episodes=3, repo_id="t/pend", root=root, episode_steps=STEPS, video=False),
+        show_progress=False,
+    ).path
 
 
 def _copy(dataset: Path, tmp_path: Path) -> Path:
@@ -37,15 +41,25 @@ def _copy(dataset: Path, tmp_path: Path) -> Path:
 
 
 def _digest(path: Path) -> dict[str, str]:
-    return {str(p.relative_to(path)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(path.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(path)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(path.rglob("*"))
+        if p.is_file()
+    }
 
 
 def _start(*args: str) -> subprocess.Popen:
     """A real `mvd` process in its own process group (as a scheduler's job step is)."""
-    return subprocess.Popen([sys.executable, "-m", "mvd_pipeline.cli", *args], cwd=REPO, start_new_session=True,
-                            env={**os.environ, "HF_HUB_OFFLINE": "1"}, stdin=subprocess.DEVNULL,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(
+        [sys.executable, "-m", "mvd_pipeline.cli", *args],
+        cwd=REPO,
+        start_new_session=True,
+        env={**os.environ, "HF_HUB_OFFLINE": "1"},
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
 
 
 def _wait_until(condition, proc: subprocess.Popen, timeout: float = 240) -> None:
@@ -92,12 +106,23 @@ def _dataset_frames(path: Path) -> tuple[int, int]:
 # ---- 1. SIGTERM ends every stage like Ctrl-C: work saved, exit 143, nothing left running -----------------
 
 
-@pytest.mark.slow
 @pytest.mark.timeout(600)
 def test_sigterm_to_collect_keeps_every_finished_episode(tmp_path):
     path = tmp_path / "t" / "sig"
-    proc = _start("collect", "pendulum_dual", "--episodes", "200", "--episode-steps", str(STEPS), "--root",
-                  str(tmp_path), "--repo-id", "t/sig", "--no-video", "--quiet")
+    proc = _start(
+        "collect",
+        "pendulum_dual",
+        "--episodes",
+        "200",
+        "--episode-steps",
+        str(STEPS),
+        "--root",
+        str(tmp_path),
+        "--repo-id",
+        "t/sig",
+        "--no-video",
+        "--quiet",
+    )
 
     def finished() -> int:
         committed = read_info(path)["total_episodes"] if (path / "meta" / "info.json").is_file() else 0
@@ -111,16 +136,40 @@ def test_sigterm_to_collect_keeps_every_finished_episode(tmp_path):
     assert not spooled_files(spool_dir(path))  # the writer drained before the exit
 
 
-@pytest.mark.slow
 @pytest.mark.timeout(600)
 def test_sigterm_to_pretrain_writes_a_checkpoint_and_a_second_process_is_refused(pendulum, tmp_path, mvd):
     run = tmp_path / "run"
-    proc = _start("pretrain", "--dataset", str(pendulum), "--method", "dreamer", "--steps", "100000", "--out", str(run),
-                  "--set", "train.checkpoint_every=100000", "--set", "train.log_every=1", *SMOKE)
+    proc = _start(
+        "pretrain",
+        "--dataset",
+        str(pendulum),
+        "--method",
+        "dreamer",
+        "--steps",
+        "100000",
+        "--out",
+        str(run),
+        "--set",
+        "train.checkpoint_every=100000",
+        "--set",
+        "train.log_every=1",
+        *SMOKE,
+    )
     _wait_until(lambda: len(_rows(run)) >= 3, proc)
     # 6. the run folder is locked while the run lives
-    second = mvd("pretrain", "--dataset", str(pendulum), "--method", "dreamer", "--steps", "5", "--out", str(run),
-                 "--resume", *SMOKE)
+    second = mvd(
+        "pretrain",
+        "--dataset",
+        str(pendulum),
+        "--method",
+        "dreamer",
+        "--steps",
+        "5",
+        "--out",
+        str(run),
+        "--resume",
+        *SMOKE,
+    )
     one_line_error(second, str(run), "in use", f"pid {proc.pid}")
     stderr = _terminate(proc, whole_group=False)
     assert proc.returncode == 143, stderr
@@ -128,14 +177,32 @@ def test_sigterm_to_pretrain_writes_a_checkpoint_and_a_second_process_is_refused
     assert load_checkpoint(run).step >= logged >= 3  # written on the way out
 
 
-@pytest.mark.slow
 @pytest.mark.timeout(600)
 def test_sigterm_to_finetune_writes_a_checkpoint_of_the_finished_episodes(pendulum, tmp_path, mvd):
     dataset, run = _copy(pendulum, tmp_path), tmp_path / "ft"
-    args = ["finetune", "--task", "pendulum_dual", "--dataset", str(dataset), "--out", str(run), "--from-scratch",
-            "--method", "dreamer", "--env-steps", "100000", "--episode-steps", str(STEPS),
-            "--set", "finetune.checkpoint_every=100000", "--set", "finetune.eval_every=100000",
-            "--set", "finetune.train_every=5", *SMOKE]
+    args = [
+        "finetune",
+        "--task",
+        "pendulum_dual",
+        "--dataset",
+        str(dataset),
+        "--out",
+        str(run),
+        "--from-scratch",
+        "--method",
+        "dreamer",
+        "--env-steps",
+        "100000",
+        "--episode-steps",
+        str(STEPS),
+        "--set",
+        "finetune.checkpoint_every=100000",
+        "--set",
+        "finetune.eval_every=100000",
+        "--set",
+        "finetune.train_every=5",
+        *SMOKE,
+    ]
     proc = _start(*args)
     _wait_until(lambda: len(_rows(run)) >= 2, proc)
     one_line_error(mvd(*args, "--resume"), "in use")
@@ -148,14 +215,32 @@ def test_sigterm_to_finetune_writes_a_checkpoint_of_the_finished_episodes(pendul
     assert episodes == 3 + counters["episodes"] and frames == STEPS * episodes
 
 
-@pytest.mark.slow
 @pytest.mark.timeout(600)
 def test_sigterm_to_reproduce_stops_its_stages(tmp_path):
     results = tmp_path / "results"
-    proc = subprocess.Popen([sys.executable, "-m", "mvd_pipeline.reproduce", "--profile", "smoke", "--jobs", "1",
-                             "--results", str(results), "--no-progress", "--cells", "pendulum_dual_dreamer"],
-                            cwd=REPO, start_new_session=True, env={**os.environ, "HF_HUB_OFFLINE": "1"},
-                            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "mvd_pipeline.reproduce",
+            "--profile",
+            "smoke",
+            "--jobs",
+            "1",
+            "--results",
+            str(results),
+            "--no-progress",
+            "--cells",
+            "pendulum_dual_dreamer",
+        ],
+        cwd=REPO,
+        start_new_session=True,
+        env={**os.environ, "HF_HUB_OFFLINE": "1"},
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     _wait_until(lambda: any(len(_rows(p.parent)) >= 2 for p in results.rglob("pretrain/metrics.jsonl")), proc)
     stderr = _terminate(proc, whole_group=False)  # the orchestrator passes it on to its stage
     assert proc.returncode == 143, stderr
@@ -168,18 +253,55 @@ def test_sigterm_to_reproduce_stops_its_stages(tmp_path):
 
 def test_checkpoints_by_wall_clock(pendulum, tmp_path, mvd):
     run = tmp_path / "run"
-    result = mvd("pretrain", "--dataset", str(pendulum), "--method", "dreamer", "--steps", "8", "--out", str(run),
-                 "--set", "train.checkpoint_every=1000", "--set", "train.keep_checkpoints=100",
-                 "--set", "train.checkpoint_minutes=1e-6", *SMOKE)
+    result = mvd(
+        "pretrain",
+        "--dataset",
+        str(pendulum),
+        "--method",
+        "dreamer",
+        "--steps",
+        "8",
+        "--out",
+        str(run),
+        "--set",
+        "train.checkpoint_every=1000",
+        "--set",
+        "train.keep_checkpoints=100",
+        "--set",
+        "train.checkpoint_minutes=1e-6",
+        *SMOKE,
+    )
     assert result.returncode == 0, result.stderr
     assert [c.name for c in list_checkpoints(run)] == [f"step-{s:09d}" for s in range(1, 9)]
 
     dataset, ft = _copy(pendulum, tmp_path), tmp_path / "ft"
-    result = mvd("finetune", "--task", "pendulum_dual", "--dataset", str(dataset), "--out", str(ft), "--from-scratch",
-                 "--method", "dreamer", "--env-steps", str(2 * STEPS), "--episode-steps", str(STEPS),
-                 "--set", "finetune.checkpoint_every=100000", "--set", "finetune.eval_every=100000",
-                 "--set", "finetune.train_every=10", "--set", "train.keep_checkpoints=100",
-                 "--set", "train.checkpoint_minutes=1e-6", *SMOKE)
+    result = mvd(
+        "finetune",
+        "--task",
+        "pendulum_dual",
+        "--dataset",
+        str(dataset),
+        "--out",
+        str(ft),
+        "--from-scratch",
+        "--method",
+        "dreamer",
+        "--env-steps",
+        str(2 * STEPS),
+        "--episode-steps",
+        str(STEPS),
+        "--set",
+        "finetune.checkpoint_every=100000",
+        "--set",
+        "finetune.eval_every=100000",
+        "--set",
+        "finetune.train_every=10",
+        "--set",
+        "train.keep_checkpoints=100",
+        "--set",
+        "train.checkpoint_minutes=1e-6",
+        *SMOKE,
+    )
     assert result.returncode == 0, result.stderr
     stored = [load_checkpoint(c).state["counters"] for c in list_checkpoints(ft)]
     assert [c["updates"] for c in stored] == list(range(1, 7))  # one after every training phase
@@ -198,8 +320,11 @@ def _damage(dataset: Path, which: str) -> Path:
         file = dataset / "meta" / "stats.json"
         file.write_text('{"action": ')
     else:
-        file = dataset / "meta" / "tasks.parquet" if which == "tasks" else \
-            next((dataset / "meta" / "episodes").rglob("*.parquet"))
+        file = (
+            dataset / "meta" / "tasks.parquet"
+            if which == "tasks"
+            else next((dataset / "meta" / "episodes").rglob("*.parquet"))
+        )
         file.write_bytes(file.read_bytes()[: file.stat().st_size // 2])
     return file
 
@@ -210,11 +335,32 @@ def test_damaged_metadata_is_one_line_in_every_stage(pendulum, tmp_path, mvd, wh
     file = _damage(dataset, which)
     before = _digest(dataset.parent)
     commands = {
-        "collect": ["collect", "pendulum_dual", "--episodes", "1", "--episode-steps", str(STEPS), "--root",
-                    str(tmp_path), "--repo-id", f"t/{dataset.name}", "--no-video", "--quiet"],
+        "collect": [
+            "collect",
+            "pendulum_dual",
+            "--episodes",
+            "1",
+            "--episode-steps",
+            str(STEPS),
+            "--root",
+            str(tmp_path),
+            "--repo-id",
+            f"t/{dataset.name}",
+            "--no-video",
+            "--quiet",
+        ],
         "pretrain": ["pretrain", "--dataset", str(dataset), "--out", str(tmp_path / "run"), *SMOKE],
-        "finetune": ["finetune", "--task", "pendulum_dual", "--dataset", str(dataset), "--out", str(tmp_path / "ft"),
-                     "--from-scratch", *SMOKE],
+        "finetune": [
+            "finetune",
+            "--task",
+            "pendulum_dual",
+            "--dataset",
+            str(dataset),
+            "--out",
+            str(tmp_path / "ft"),
+            "--from-scratch",
+            *SMOKE,
+        ],
         "push": ["push", str(dataset), "--repo-id", "t/pend"],
     }
     for stage, args in commands.items():
@@ -228,18 +374,33 @@ def test_damaged_metadata_is_one_line_in_every_stage(pendulum, tmp_path, mvd, wh
 # ---- 4. recipe keys owned by --method and --device ---------------------------------------------------------
 
 
-@pytest.mark.parametrize("key, owner", [("world_model.latent='gaussian'", "--method"),
-                                        ("world_model.objective='contrastive'", "--method"),
-                                        ("world_model.view_fusion='poe'", "--method"),
-                                        ("agent.device='cuda'", "--device")])
+@pytest.mark.parametrize(
+    "key, owner",
+    [
+        ("world_model.latent='gaussian'", "--method"),
+        ("world_model.objective='contrastive'", "--method"),
+        ("world_model.view_fusion='poe'", "--method"),
+        ("agent.device='cuda'", "--device"),
+    ],
+)
 def test_recipe_keys_that_another_input_sets_are_refused(pendulum, tmp_path, mvd, key, owner):
     result = mvd("pretrain", "--dataset", str(pendulum), "--out", str(tmp_path / "run"), "--set", key, *SMOKE)
     one_line_error(result, key.split("=")[0], owner)
     recipe = tmp_path / "mine.toml"
     section, rest = key.split(".", 1)
     recipe.write_text(f'extends = "smoke"\n[{section}]\n{rest.replace(chr(39), chr(34))}\n')
-    result = mvd("pretrain", "--dataset", str(pendulum), "--out", str(tmp_path / "run"), "--recipe", str(recipe),
-                 "--device", "cpu", "--quiet")
+    result = mvd(
+        "pretrain",
+        "--dataset",
+        str(pendulum),
+        "--out",
+        str(tmp_path / "run"),
+        "--recipe",
+        str(recipe),
+        "--device",
+        "cpu",
+        "--quiet",
+    )
     one_line_error(result, key.split("=")[0], owner, str(recipe))
     assert not (tmp_path / "run").exists()
 
@@ -263,7 +424,21 @@ def test_resume_uses_the_stored_recipe_and_refuses_another(pendulum, tmp_path, m
     changed = mvd(*base, "--resume", "--steps", "8", "--set", "world_model.lr=1e-3", *SMOKE)
     one_line_error(changed, "world_model.lr", "--override")
     assert load_checkpoint(run).step == 6
-    overridden = mvd(*base, "--resume", "--steps", "8", "--recipe", "smoke", "--set", "world_model.deter=24",
-                     "--set", "world_model.lr=1e-3", "--override", "--device", "cpu", "--quiet")
+    overridden = mvd(
+        *base,
+        "--resume",
+        "--steps",
+        "8",
+        "--recipe",
+        "smoke",
+        "--set",
+        "world_model.deter=24",
+        "--set",
+        "world_model.lr=1e-3",
+        "--override",
+        "--device",
+        "cpu",
+        "--quiet",
+    )
     assert overridden.returncode == 0, overridden.stderr
     assert load_checkpoint(run).state["recipe"]["agent"]["world_model"]["lr"] == 1e-3

@@ -88,14 +88,16 @@ def open_dataset(spec: str | Path, root: str | Path = "datasets") -> Path:
     if isinstance(spec, str) and is_lerobot_dataset(Path(root) / spec):
         return Path(root) / spec
     if path.exists():
-        raise UserError(f"{path} is not a LeRobot dataset (no meta/info.json); pass a dataset folder "
-                        "or a Hub repo id USER/NAME")
+        raise UserError(
+            f"{path} is not a LeRobot dataset (no meta/info.json); pass a dataset folder or a Hub repo id USER/NAME"
+        )
     from mvd_pipeline.data.collect import _REPO_ID
     from mvd_pipeline.data.hub import pull_dataset
 
     if not isinstance(spec, str) or not _REPO_ID.match(spec):
-        raise UserError(f"dataset {str(spec)!r} not found: it is neither a folder nor a Hub repo id "
-                        "USER/NAME; check the path")
+        raise UserError(
+            f"dataset {str(spec)!r} not found: it is neither a folder nor a Hub repo id USER/NAME; check the path"
+        )
     return pull_dataset(spec, root)
 
 
@@ -103,14 +105,15 @@ def check_image_size(image_size) -> int:
     """The model's image size as one int (square images), or a UserError saying why not."""
     if isinstance(image_size, (tuple, list)):
         if len(image_size) != 2 or image_size[0] != image_size[1]:
-            raise UserError(f"image size {tuple(image_size)} is not square; the world model needs square "
-                            "images, pass one number such as 64")
+            raise UserError(
+                f"image size {tuple(image_size)} is not square; the world model needs square "
+                "images, pass one number such as 64"
+            )
         image_size = image_size[0]
     if isinstance(image_size, bool) or not isinstance(image_size, (int, np.integer)):
         raise UserError(f"image size must be a whole number of pixels, not {image_size!r}; use e.g. 64")
     if image_size < MIN_IMAGE_SIZE:
-        raise UserError(f"image size {image_size} is too small (the minimum is {MIN_IMAGE_SIZE} pixels); "
-                        "use e.g. 64")
+        raise UserError(f"image size {image_size} is too small (the minimum is {MIN_IMAGE_SIZE} pixels); use e.g. 64")
     return int(image_size)
 
 
@@ -143,13 +146,22 @@ def _fingerprint_columns(columns: list[str], views: list[str]) -> list[str]:
     keep = []
     relevant = [image_key(v) for v in views] + [ACTION, REWARD, DONE, TRUNCATED]
     for c in columns:
-        if c in ("episode_index", "length", "dataset_from_index", "dataset_to_index",
-                 "data/chunk_index", "data/file_index"):
+        if c in (
+            "episode_index",
+            "length",
+            "dataset_from_index",
+            "dataset_to_index",
+            "data/chunk_index",
+            "data/file_index",
+        ):
             keep.append(c)
         elif c.startswith("videos/") and any(c.startswith(f"videos/{k}/") for k in relevant):
             keep.append(c)
-        elif c.startswith("stats/") and any(c.startswith(f"stats/{k}/") for k in relevant) and \
-                c.rsplit("/", 1)[1] in ("min", "max", "mean", "std", "count"):
+        elif (
+            c.startswith("stats/")
+            and any(c.startswith(f"stats/{k}/") for k in relevant)
+            and c.rsplit("/", 1)[1] in ("min", "max", "mean", "std", "count")
+        ):
             keep.append(c)
     return keep
 
@@ -166,8 +178,9 @@ def _read_source(path: Path, views: list[str] | None, image_size: int) -> _Sourc
     fps = float(info["fps"])
     available = views_of(features)
     if not available:
-        raise UserError(f"{path} has no camera (no observation.images.* feature); the world model needs "
-                        "at least one view")
+        raise UserError(
+            f"{path} has no camera (no observation.images.* feature); the world model needs at least one view"
+        )
     if views is None:
         chosen = list(available)
     else:
@@ -176,11 +189,13 @@ def _read_source(path: Path, views: list[str] | None, image_size: int) -> _Sourc
         chosen = list(views)
         unknown = [v for v in chosen if v not in available]
         if unknown:
-            raise UserError(f"unknown view(s) {', '.join(unknown)} for {path.name}; its cameras are "
-                            f"{', '.join(available)}")
+            raise UserError(
+                f"unknown view(s) {', '.join(unknown)} for {path.name}; its cameras are {', '.join(available)}"
+            )
         if len(set(chosen)) != len(chosen) or not chosen:
-            raise UserError(f"views {chosen} must name each camera once, at least one; its cameras are "
-                            f"{', '.join(available)}")
+            raise UserError(
+                f"views {chosen} must name each camera once, at least one; its cameras are {', '.join(available)}"
+            )
     if ACTION not in features:
         raise UserError(f"{path} has no 'action' feature; the world model needs the actions")
     action_dim = int(np.prod(features[ACTION]["shape"]))
@@ -193,11 +208,12 @@ def _read_source(path: Path, views: list[str] | None, image_size: int) -> _Sourc
         if list(names)[:1] == ["channels"] or (shape[0] == 3 and shape[2] != 3):
             shape = (shape[1], shape[2], shape[0])
         if shape[2] != 3:
-            raise UserError(f"camera {v} of {path.name} has {shape[2]} channels, not 3 (RGB); choose "
-                            "other --views")
+            raise UserError(f"camera {v} of {path.name} has {shape[2]} channels, not 3 (RGB); choose other --views")
         if min(shape[0], shape[1]) < MIN_IMAGE_SIZE:
-            raise UserError(f"camera {v} of {path.name} is {shape[0]}x{shape[1]}, smaller than "
-                            f"{MIN_IMAGE_SIZE} pixels; it cannot be used")
+            raise UserError(
+                f"camera {v} of {path.name} is {shape[0]}x{shape[1]}, smaller than "
+                f"{MIN_IMAGE_SIZE} pixels; it cannot be used"
+            )
         shapes[v] = (int(shape[0]), int(shape[1]))
 
     files = sorted((path / "meta" / "episodes").glob("*/*.parquet"))
@@ -211,25 +227,39 @@ def _read_source(path: Path, views: list[str] | None, image_size: int) -> _Sourc
         episodes.extend(table.select(cols).to_pylist())
     total = int(info.get("total_episodes", len(episodes)))
     if len(episodes) < total:
-        raise UserError(f"{path} lists {total} episodes in meta/info.json but meta/episodes holds "
-                        f"{len(episodes)}; the dataset is incomplete, re-download or re-collect it")
+        raise UserError(
+            f"{path} lists {total} episodes in meta/info.json but meta/episodes holds "
+            f"{len(episodes)}; the dataset is incomplete, re-download or re-collect it"
+        )
     episodes = sorted(episodes, key=lambda e: e["episode_index"])[:total]
     if [e["episode_index"] for e in episodes] != list(range(len(episodes))):
-        raise UserError(f"{path}: episode indices in meta/episodes are not 0..{len(episodes) - 1}; "
-                        "the dataset is damaged")
-    fingerprints = [hashlib.sha1(json.dumps(e, sort_keys=True, default=str).encode()).hexdigest()[:20]
-                    for e in episodes]
+        raise UserError(
+            f"{path}: episode indices in meta/episodes are not 0..{len(episodes) - 1}; the dataset is damaged"
+        )
+    fingerprints = [
+        hashlib.sha1(json.dumps(e, sort_keys=True, default=str).encode()).hexdigest()[:20] for e in episodes
+    ]
     config = {
         "format": CACHE_FORMAT,
         "fps": fps,
         "views": chosen,
         "image_size": image_size,
-        "features": {k: {"dtype": features[k]["dtype"], "shape": list(features[k]["shape"])}
-                     for k in [image_key(v) for v in chosen] + [ACTION, REWARD, DONE, TRUNCATED]
-                     if k in features},
+        "features": {
+            k: {"dtype": features[k]["dtype"], "shape": list(features[k]["shape"])}
+            for k in [image_key(v) for v in chosen] + [ACTION, REWARD, DONE, TRUNCATED]
+            if k in features
+        },
     }
-    return _Source(path=path, info=info, views=chosen, episodes=episodes, fingerprints=fingerprints,
-                   action_dim=action_dim, source_shapes=shapes, config=config)
+    return _Source(
+        path=path,
+        info=info,
+        views=chosen,
+        episodes=episodes,
+        fingerprints=fingerprints,
+        action_dim=action_dim,
+        source_shapes=shapes,
+        config=config,
+    )
 
 
 def _config_key(config: dict) -> str:
@@ -238,8 +268,10 @@ def _config_key(config: dict) -> str:
 
 def _corrupt(file: Path, error: BaseException) -> UserError:
     cause = str(error).splitlines()[0] if str(error) else type(error).__name__
-    return UserError(f"cannot read {file}: {type(error).__name__}: {cause[:200]}; the file is corrupt or "
-                     "truncated, re-download or re-collect the dataset")
+    return UserError(
+        f"cannot read {file}: {type(error).__name__}: {cause[:200]}; the file is corrupt or "
+        "truncated, re-download or re-collect the dataset"
+    )
 
 
 def _to_square(frames_hwc: np.ndarray, size: int) -> np.ndarray:
@@ -250,11 +282,12 @@ def _to_square(frames_hwc: np.ndarray, size: int) -> np.ndarray:
     if h != w:
         m = min(h, w)
         top, left = (h - m) // 2, (w - m) // 2
-        frames_hwc = frames_hwc[:, top:top + m, left:left + m]
+        frames_hwc = frames_hwc[:, top : top + m, left : left + m]
     if frames_hwc.shape[1] == size:
         return frames_hwc
-    return np.stack([cv2.resize(np.ascontiguousarray(f), (size, size), interpolation=cv2.INTER_AREA)
-                     for f in frames_hwc])
+    return np.stack(
+        [cv2.resize(np.ascontiguousarray(f), (size, size), interpolation=cv2.INTER_AREA) for f in frames_hwc]
+    )
 
 
 def _column_array(column, length: int) -> np.ndarray:
@@ -264,8 +297,9 @@ def _column_array(column, length: int) -> np.ndarray:
 
     if isinstance(column, pa.ChunkedArray):
         column = column.combine_chunks()
-    while pa.types.is_list(column.type) or pa.types.is_fixed_size_list(column.type) or \
-            pa.types.is_large_list(column.type):
+    while (
+        pa.types.is_list(column.type) or pa.types.is_fixed_size_list(column.type) or pa.types.is_large_list(column.type)
+    ):
         column = pc.list_flatten(column)
     return column.to_numpy(zero_copy_only=False).reshape(length, -1)
 
@@ -316,7 +350,8 @@ class _EpisodeReader:
 
         meta = self.source.episodes[ep]
         file = self.source.path / self.source.info["data_path"].format(
-            chunk_index=meta["data/chunk_index"], file_index=meta["data/file_index"])
+            chunk_index=meta["data/chunk_index"], file_index=meta["data/file_index"]
+        )
         if file != self._data_file:
             self._data_file, self._pending = file, {}
             try:
@@ -338,15 +373,18 @@ class _EpisodeReader:
             index = table.column("episode_index").to_numpy()
             for e in np.unique(index):
                 if int(e) >= ep:
-                    self._pending.setdefault(int(e), []).append(table.filter(pc.equal(
-                        table.column("episode_index"), e)))
+                    self._pending.setdefault(int(e), []).append(
+                        table.filter(pc.equal(table.column("episode_index"), e))
+                    )
         parts = self._pending.pop(ep, [])
         table = pa.concat_tables(parts) if parts else None
         if table is None or len(table) != length:
             got = 0 if table is None else len(table)
-            raise UserError(f"cannot read episode {ep} from {file}: {got} rows found, meta/episodes says "
-                            f"{length}; the file is truncated or does not match, re-download or re-collect "
-                            "the dataset")
+            raise UserError(
+                f"cannot read episode {ep} from {file}: {got} rows found, meta/episodes says "
+                f"{length}; the file is truncated or does not match, re-download or re-collect "
+                "the dataset"
+            )
         return file, table
 
     def _group_may_hold(self, group: int, ep: int) -> bool:
@@ -369,14 +407,13 @@ class _EpisodeReader:
         key = image_key(view)
         meta = self.source.episodes[ep]
         file = self.source.path / self.source.info["video_path"].format(
-            video_key=key, chunk_index=meta[f"videos/{key}/chunk_index"],
-            file_index=meta[f"videos/{key}/file_index"])
+            video_key=key, chunk_index=meta[f"videos/{key}/chunk_index"], file_index=meta[f"videos/{key}/file_index"]
+        )
         if not file.is_file():
-            raise UserError(f"video file {file} of episode {ep} is missing; re-download or re-collect "
-                            "the dataset")
+            raise UserError(f"video file {file} of episode {ep} is missing; re-download or re-collect the dataset")
         shifted = (float(meta[f"videos/{key}/from_timestamp"]) + timestamps.astype(np.float64)).tolist()
         for i in range(0, len(shifted), _DECODE_CHUNK):
-            part = shifted[i:i + _DECODE_CHUNK]
+            part = shifted[i : i + _DECODE_CHUNK]
             try:
                 frames = decode_video_frames(file, part, TOLERANCE_S, None, return_uint8=True)
             except UserError:
@@ -394,8 +431,12 @@ class _EpisodeReader:
         column = table.column(image_key(view))
         for i in range(0, len(table), _DECODE_CHUNK):
             try:
-                yield np.stack([np.asarray(decoder.decode_example(item).convert("RGB"), dtype=np.uint8)
-                                for item in column.slice(i, _DECODE_CHUNK).to_pylist()])
+                yield np.stack(
+                    [
+                        np.asarray(decoder.decode_example(item).convert("RGB"), dtype=np.uint8)
+                        for item in column.slice(i, _DECODE_CHUNK).to_pylist()
+                    ]
+                )
             except Exception as e:  # noqa: BLE001 - PIL raises several types for a broken PNG
                 raise _corrupt(file, e) from e
 
@@ -406,8 +447,9 @@ class _EpisodeReader:
         features = self.source.info["features"]
         frame_index = table.column("frame_index").to_numpy()
         if not np.array_equal(frame_index, np.arange(length)):
-            raise UserError(f"episode {ep} in {file} has frame indices that are not 0..{length - 1}; "
-                            "the dataset is damaged")
+            raise UserError(
+                f"episode {ep} in {file} has frame indices that are not 0..{length - 1}; the dataset is damaged"
+            )
         timestamps = table.column("timestamp").to_numpy()
 
         images = np.empty((length, len(self.source.views), 3, self.size, self.size), np.uint8)
@@ -420,11 +462,13 @@ class _EpisodeReader:
             done = 0
             for frames in chunks:
                 if frames.shape[1:3] != self.source.source_shapes[view]:
-                    raise UserError(f"camera {view} of episode {ep} decodes to {frames.shape[1]}x"
-                                    f"{frames.shape[2]}, meta/info.json says {self.source.source_shapes[view]}; "
-                                    "the dataset is damaged")
+                    raise UserError(
+                        f"camera {view} of episode {ep} decodes to {frames.shape[1]}x"
+                        f"{frames.shape[2]}, meta/info.json says {self.source.source_shapes[view]}; "
+                        "the dataset is damaged"
+                    )
                 n = len(frames)
-                images[done:done + n, j] = _to_square(frames, self.size).transpose(0, 3, 1, 2)
+                images[done : done + n, j] = _to_square(frames, self.size).transpose(0, 3, 1, 2)
                 done += n
 
         list(self._decode_pool.map(one_view, range(len(self.source.views)), self.source.views))
@@ -449,15 +493,19 @@ class _EpisodeReader:
 
         meta = self.source.episodes[ep]
         file = self.source.path / self.source.info["data_path"].format(
-            chunk_index=meta["data/chunk_index"], file_index=meta["data/file_index"])
+            chunk_index=meta["data/chunk_index"], file_index=meta["data/file_index"]
+        )
         cols = [ACTION] + ([REWARD] if REWARD in self.source.info["features"] else [])
         try:
             table = pq.read_table(file, columns=cols, filters=[("episode_index", "=", ep)])
         except Exception as e:  # noqa: BLE001
             raise _corrupt(file, e) from e
         action = _column_array(table.column(ACTION), len(table)).astype(np.float32)
-        reward = (_column_array(table.column(REWARD), len(table))[:, 0].astype(np.float32)
-                  if REWARD in cols else np.zeros(len(table), np.float32))
+        reward = (
+            _column_array(table.column(REWARD), len(table))[:, 0].astype(np.float32)
+            if REWARD in cols
+            else np.zeros(len(table), np.float32)
+        )
         return action, reward
 
 
@@ -511,10 +559,17 @@ class EpisodeCache:
     # -- construction -----------------------------------------------------------------------------
 
     @classmethod
-    def load_or_build(cls, dataset: str | Path, views: list[str] | str | None = None,
-                      image_size=DEFAULT_IMAGE_SIZE, *, root: str | Path = "datasets",
-                      cache_dir: str | Path | None = None, progress: bool = True,
-                      min_views: int = 1) -> "EpisodeCache":
+    def load_or_build(
+        cls,
+        dataset: str | Path,
+        views: list[str] | str | None = None,
+        image_size=DEFAULT_IMAGE_SIZE,
+        *,
+        root: str | Path = "datasets",
+        cache_dir: str | Path | None = None,
+        progress: bool = True,
+        min_views: int = 1,
+    ) -> EpisodeCache:
         """The cache of `dataset` (a folder or Hub repo id), brought up to date with it.
 
         Decodes only what is missing: everything the first time, the added episodes after episodes
@@ -530,9 +585,11 @@ class EpisodeCache:
         source = _read_source(path, views, size)
         if len(source.views) < min_views:
             available = views_of(source.info["features"])
-            raise UserError(f"the method needs {min_views} cameras but {'the chosen views are' if views else path.name + ' has'} "
-                            f"{len(source.views)} ({', '.join(source.views)}); the dataset's cameras are "
-                            f"{', '.join(available)}: choose a single-view method or a dataset with more cameras")
+            raise UserError(
+                f"the method needs {min_views} cameras but {'the chosen views are' if views else path.name + ' has'} "
+                f"{len(source.views)} ({', '.join(source.views)}); the dataset's cameras are "
+                f"{', '.join(available)}: choose a single-view method or a dataset with more cameras"
+            )
         base = Path(cache_dir) if cache_dir is not None else sidecar(path, "cache")
         try:
             existing = next(p for p in [base, *base.parents] if p.exists())
@@ -540,8 +597,9 @@ class EpisodeCache:
                 raise PermissionError(13, "Permission denied")
             base.mkdir(parents=True, exist_ok=True)
         except OSError as e:
-            raise UserError(f"cannot write the episode cache at {base}: {e.strerror}; pass a writable "
-                            "cache_dir (--cache-dir)") from e
+            raise UserError(
+                f"cannot write the episode cache at {base}: {e.strerror}; pass a writable cache_dir (--cache-dir)"
+            ) from e
         directory = base / f"v{len(source.views)}-{size}px-{_config_key(source.config)}"
         with _locked(base):
             for stale in base.glob("*.building-*"):
@@ -559,15 +617,15 @@ class EpisodeCache:
             manifest = cls._read_manifest(directory)
         return cls(directory, manifest, dataset_path=path)
 
-    build = load_or_build
-
     @classmethod
-    def open(cls, directory: str | Path) -> "EpisodeCache":
+    def open(cls, directory: str | Path) -> EpisodeCache:
         """An existing cache folder as it is (no check against its dataset)."""
         manifest = cls._read_manifest(Path(directory))
         if manifest is None:
-            raise UserError(f"{directory} is not an episode cache (no manifest.json); build it with "
-                            "EpisodeCache.load_or_build(dataset)")
+            raise UserError(
+                f"{directory} is not an episode cache (no manifest.json); build it with "
+                "EpisodeCache.load_or_build(dataset)"
+            )
         return cls(Path(directory), manifest)
 
     @staticmethod
@@ -579,7 +637,7 @@ class EpisodeCache:
         if manifest.get("format") != CACHE_FORMAT:
             return None
         frames = int(manifest["num_frames"])
-        for name, dtype in _FILES.items():  # a file shorter than its commit: not a cache
+        for name in _FILES:  # a file shorter than its commit: not a cache
             need = frames * manifest["row_bytes"][name]
             if not (directory / name).is_file() or (directory / name).stat().st_size < need:
                 return None
@@ -630,9 +688,14 @@ class EpisodeCache:
             "source_shapes": {k: list(s) for k, s in source.source_shapes.items()},
             "action_dim": a,
             "layout": "images.u8 (N, V, 3, H, W) uint8; action.f32 (N, A); reward.f32 (N,); done.u8, "
-                      "truncated.u8 (N,); rows in LeRobot's convention (unshifted)",
-            "row_bytes": {"images.u8": v * 3 * size * size, "action.f32": 4 * a, "reward.f32": 4,
-                          "done.u8": 1, "truncated.u8": 1},
+            "truncated.u8 (N,); rows in LeRobot's convention (unshifted)",
+            "row_bytes": {
+                "images.u8": v * 3 * size * size,
+                "action.f32": 4 * a,
+                "reward.f32": 4,
+                "done.u8": 1,
+                "truncated.u8": 1,
+            },
             "num_frames": 0,
             "episodes": [],
         }
@@ -657,8 +720,7 @@ class EpisodeCache:
         os.replace(staging, directory)
 
     @classmethod
-    def _extend(cls, directory: Path, manifest: dict, source: _Source, size: int, progress: bool,
-                keep: int) -> None:
+    def _extend(cls, directory: Path, manifest: dict, source: _Source, size: int, progress: bool, keep: int) -> None:
         """Keep the first `keep` episodes, adopt recognised appended ones, decode the dataset's new ones."""
         changed = False
         for i in range(keep):
@@ -676,10 +738,17 @@ class EpisodeCache:
             cls._decode_into(directory, manifest, source, size, progress, first=keep)
 
     @classmethod
-    def _decode_into(cls, directory: Path, manifest: dict, source: _Source, size: int, progress: bool,
-                     first: int) -> None:
-        from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,
-                                   TimeElapsedColumn, TimeRemainingColumn)
+    def _decode_into(
+        cls, directory: Path, manifest: dict, source: _Source, size: int, progress: bool, first: int
+    ) -> None:
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
 
         from mvd_pipeline.progress import console
 
@@ -688,14 +757,24 @@ class EpisodeCache:
         if resized:
             shapes = ", ".join(f"{v} {source.source_shapes[v][0]}x{source.source_shapes[v][1]}" for v in resized)
             crop = any(source.source_shapes[v][0] != source.source_shapes[v][1] for v in resized)
-            console.print(f"resizing {shapes} to {size}x{size} (the model's size"
-                          f"{'; non-square frames centre-cropped first' if crop else ''}, cv2 INTER_AREA)")
+            console.print(
+                f"resizing {shapes} to {size}x{size} (the model's size"
+                f"{'; non-square frames centre-cropped first' if crop else ''}, cv2 INTER_AREA)"
+            )
         files = {name: open(directory / name, "r+b") for name in _FILES}
         reader = _EpisodeReader(source, size)
-        bar = Progress(TextColumn("[bold]decoding {task.fields[name]}"), BarColumn(), MofNCompleteColumn(),
-                       TextColumn("episodes"), TextColumn("{task.fields[fps]:>7.0f} frames/s"),
-                       TimeElapsedColumn(), TimeRemainingColumn(), console=console,
-                       disable=not progress or not todo, transient=False)
+        bar = Progress(
+            TextColumn("[bold]decoding {task.fields[name]}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("episodes"),
+            TextColumn("{task.fields[fps]:>7.0f} frames/s"),
+            TimeElapsedColumn(),
+            TimeRemainingColumn(),
+            console=console,
+            disable=not progress or not todo,
+            transient=False,
+        )
         try:
             offset_frames = int(manifest["num_frames"])
             for name, f in files.items():  # drop bytes of an uncommitted earlier build
@@ -712,9 +791,14 @@ class EpisodeCache:
                     files["reward.f32"].write(np.ascontiguousarray(data["reward"], np.float32).data)
                     files["done.u8"].write(np.ascontiguousarray(data["done"], np.uint8).data)
                     files["truncated.u8"].write(np.ascontiguousarray(data["truncated"], np.uint8).data)
-                    manifest["episodes"].append({"length": length, "source": "dataset",
-                                                 "fingerprint": source.fingerprints[ep],
-                                                 "digest": _digest(data["action"], data["reward"])})
+                    manifest["episodes"].append(
+                        {
+                            "length": length,
+                            "source": "dataset",
+                            "fingerprint": source.fingerprints[ep],
+                            "digest": _digest(data["action"], data["reward"]),
+                        }
+                    )
                     manifest["num_frames"] = int(manifest["num_frames"]) + length
                     since_commit += length
                     done_frames += length
@@ -740,8 +824,9 @@ class EpisodeCache:
     def _refresh(self) -> None:
         m = self._manifest
         lengths = np.asarray([e["length"] for e in m["episodes"]], np.int64)
-        starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64) if len(lengths) \
-            else np.zeros(0, np.int64)
+        starts = (
+            np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64) if len(lengths) else np.zeros(0, np.int64)
+        )
         lengths.setflags(write=False)
         starts.setflags(write=False)
         self._row_bytes = dict(m["row_bytes"])
@@ -806,27 +891,18 @@ class EpisodeCache:
         """(N, A) float32: row t's action (taken at t; *not* shifted)."""
         return self._memmap("action.f32", np.float32, (self.action_dim,))
 
-    @property
-    def rewards(self) -> np.ndarray:
-        """(N,) float32: row t's `next.reward` (received after acting at t; *not* shifted)."""
-        return self._memmap("reward.f32", np.float32, ())
-
-    @property
-    def dones(self) -> np.ndarray:
-        return self._memmap("done.u8", np.uint8, ()).astype(bool)
-
-    @property
-    def truncateds(self) -> np.ndarray:
-        return self._memmap("truncated.u8", np.uint8, ()).astype(bool)
-
     def episode(self, index: int) -> dict[str, np.ndarray]:
         """All cached rows of one episode (in RAM): images, action, reward, done, truncated."""
         _, lengths, starts, _ = self._table
         s, n = int(starts[index]), int(lengths[index])
         out = {}
-        for name, key, dtype in (("images.u8", "images", np.uint8), ("action.f32", "action", np.float32),
-                                 ("reward.f32", "reward", np.float32), ("done.u8", "done", np.uint8),
-                                 ("truncated.u8", "truncated", np.uint8)):
+        for name, key, dtype in (
+            ("images.u8", "images", np.uint8),
+            ("action.f32", "action", np.float32),
+            ("reward.f32", "reward", np.float32),
+            ("done.u8", "done", np.uint8),
+            ("truncated.u8", "truncated", np.uint8),
+        ):
             buf = np.empty(n * self._row_bytes[name], np.uint8)
             self.read_rows(name, s, n, buf)
             out[key] = buf.view(dtype)
@@ -861,22 +937,21 @@ class EpisodeCache:
         views = self.views
         missing = [v for v in views if v not in record.images]
         if missing:
-            raise UserError(f"the episode lacks camera(s) {', '.join(missing)}; the cache holds "
-                            f"{', '.join(views)}")
+            raise UserError(f"the episode lacks camera(s) {', '.join(missing)}; the cache holds {', '.join(views)}")
         length = len(record.action)
         if length == 0:
             raise UserError("cannot append an empty episode")
         action = np.asarray(record.action, np.float32).reshape(length, -1)
         if action.shape[1] != self.action_dim:
-            raise UserError(f"the episode's actions have {action.shape[1]} dimensions, the cache "
-                            f"{self.action_dim}")
+            raise UserError(f"the episode's actions have {action.shape[1]} dimensions, the cache {self.action_dim}")
         size = self.image_size
         frames = []
         for v in views:
             img = np.asarray(record.images[v])
             if img.dtype != np.uint8 or img.ndim != 4 or img.shape[-1] != 3 or len(img) != length:
-                raise UserError(f"camera {v} of the episode must be ({length}, H, W, 3) uint8, not "
-                                f"{img.shape} {img.dtype}")
+                raise UserError(
+                    f"camera {v} of the episode must be ({length}, H, W, 3) uint8, not {img.shape} {img.dtype}"
+                )
             if img.shape[1:3] != (size, size):
                 img = _to_square(img, size)
             frames.append(img.transpose(0, 3, 1, 2))
@@ -888,19 +963,26 @@ class EpisodeCache:
         with _locked(base):
             manifest = self._read_manifest(self.directory)
             if manifest is None or manifest["config"] != self._manifest["config"]:
-                raise UserError(f"the episode cache {self.directory} was rebuilt or removed by another "
-                                "process; open it again")
+                raise UserError(
+                    f"the episode cache {self.directory} was rebuilt or removed by another process; open it again"
+                )
             files = {name: open(self.directory / name, "r+b") for name in _FILES}
             try:
                 n = int(manifest["num_frames"])
-                for name, data in (("images.u8", images), ("action.f32", action), ("reward.f32", reward),
-                                   ("done.u8", done), ("truncated.u8", truncated)):
+                for name, data in (
+                    ("images.u8", images),
+                    ("action.f32", action),
+                    ("reward.f32", reward),
+                    ("done.u8", done),
+                    ("truncated.u8", truncated),
+                ):
                     f = files[name]
                     f.truncate(n * manifest["row_bytes"][name])
                     f.seek(0, os.SEEK_END)
                     f.write(np.ascontiguousarray(data).data)
-                manifest["episodes"].append({"length": length, "source": "appended", "fingerprint": None,
-                                             "digest": _digest(action, reward)})
+                manifest["episodes"].append(
+                    {"length": length, "source": "appended", "fingerprint": None, "digest": _digest(action, reward)}
+                )
                 manifest["num_frames"] = n + length
                 self._commit(self.directory, manifest, files)
             finally:
@@ -923,8 +1005,10 @@ class EpisodeCache:
         self.close()
 
     def __repr__(self) -> str:
-        return (f"EpisodeCache({self.directory}, episodes={self.num_episodes}, frames={self.num_frames}, "
-                f"views={self.views}, size={self.image_size})")
+        return (
+            f"EpisodeCache({self.directory}, episodes={self.num_episodes}, frames={self.num_frames}, "
+            f"views={self.views}, size={self.image_size})"
+        )
 
 
 def split_episodes(n: int, holdout_fraction: float = 0.1, seed: int = 0) -> tuple[list[int], list[int]]:

@@ -19,8 +19,16 @@ from pathlib import Path
 
 from mvd_pipeline.data.episodes import EpisodeRecord
 from mvd_pipeline.data.features import dataset_features
-from mvd_pipeline.data.writer import (BackgroundDatasetWriter, DatasetSpec, DatasetWriter, check_metadata,
-                                      committed_info, is_lerobot_dataset, read_info, sidecar)
+from mvd_pipeline.data.writer import (
+    BackgroundDatasetWriter,
+    DatasetSpec,
+    DatasetWriter,
+    check_metadata,
+    committed_info,
+    is_lerobot_dataset,
+    read_info,
+    sidecar,
+)
 from mvd_pipeline.envs import TASK_SIMULATOR, get_task_spec, make_env, resolve_views
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.policies import check_policy, make_policy
@@ -100,16 +108,34 @@ def dataset_spec_for_env(task_name: str, env, path: Path, repo_id: str, video: b
     task = get_task_spec(task_name)
     fps = task.fps(env.action_repeat)
     if abs(fps - round(fps)) > 1e-6:
-        raise UserError(f"action repeat {env.action_repeat} gives {fps:.3f} fps; LeRobot needs an "
-                        "integer fps, choose another --action-repeat")
+        raise UserError(
+            f"action repeat {env.action_repeat} gives {fps:.3f} fps; LeRobot needs an "
+            "integer fps, choose another --action-repeat"
+        )
     # Per-dimension state names ("arm_angles.0", ...); an existing dataset keeps the ones it has.
-    names = (committed_info(path)["features"].get("observation.state", {}).get("names") if is_lerobot_dataset(path)
-             else task.state_names(env.state_dim))
-    features = dataset_features(env.views, env.size, env.state_dim, task.action_dim, video,
-                                state_names=names if isinstance(names, list) and len(names) == env.state_dim else None)
+    names = (
+        committed_info(path)["features"].get("observation.state", {}).get("names")
+        if is_lerobot_dataset(path)
+        else task.state_names(env.state_dim)
+    )
+    features = dataset_features(
+        env.views,
+        env.size,
+        env.state_dim,
+        task.action_dim,
+        video,
+        state_names=names if isinstance(names, list) and len(names) == env.state_dim else None,
+    )
     robot = "panda" if TASK_SIMULATOR[task_name] == "robosuite" else f"dm_control.{task_name.split('_')[0]}"
-    return DatasetSpec(path=path, repo_id=repo_id, features=features, fps=int(round(fps)),
-                       task=f"{task_name}: {task.description}", robot_type=robot, use_videos=video)
+    return DatasetSpec(
+        path=path,
+        repo_id=repo_id,
+        features=features,
+        fps=int(round(fps)),
+        task=f"{task_name}: {task.description}",
+        robot_type=robot,
+        use_videos=video,
+    )
 
 
 def repo_id_of(path: Path) -> str:
@@ -118,12 +144,19 @@ def repo_id_of(path: Path) -> str:
 
 
 def _make_env(cfg: CollectConfig):
-    return make_env(cfg.task, size=cfg.size, action_repeat=cfg.action_repeat, seed=cfg.seed,
-                    views=cfg.views, episode_steps=cfg.episode_steps)
+    return make_env(
+        cfg.task,
+        size=cfg.size,
+        action_repeat=cfg.action_repeat,
+        seed=cfg.seed,
+        views=cfg.views,
+        episode_steps=cfg.episode_steps,
+    )
 
 
-def _play_into(cfg: CollectConfig, path: Path, repo_id: str, episodes: int,
-               first_index: int | None, report, on_ready=lambda: None) -> tuple[int, bool]:
+def _play_into(
+    cfg: CollectConfig, path: Path, repo_id: str, episodes: int, first_index: int | None, report, on_ready=lambda: None
+) -> tuple[int, bool]:
     """Play `episodes` episodes into the dataset at `path`. Returns (dataset total, interrupted).
 
     first_index: the episode index (hence seed) of the first episode; None continues the dataset.
@@ -173,9 +206,16 @@ def collect(cfg: CollectConfig, show_progress: bool = True) -> CollectResult:
             total, interrupted = _play_into(cfg, path, cfg.repo_id, cfg.episodes, None, report, on_ready)
         else:
             total, interrupted = _collect_parallel(cfg, path, report, on_ready)
-    return CollectResult(path=path, episodes_added=len(returns), total_episodes=total, frames=frames,
-                         seconds=time.perf_counter() - start, returns=returns, interrupted=interrupted,
-                         startup_seconds=ready_at - start)
+    return CollectResult(
+        path=path,
+        episodes_added=len(returns),
+        total_episodes=total,
+        frames=frames,
+        seconds=time.perf_counter() - start,
+        returns=returns,
+        interrupted=interrupted,
+        startup_seconds=ready_at - start,
+    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -213,8 +253,12 @@ def _merge_shards(target: Path, repo_id: str, shards: list[Path]) -> None:
     if not sources or sources == [target]:
         return
     merged = sidecar(target, "new")
-    aggregate_datasets(repo_ids=[f"{repo_id}-part{i}" for i in range(len(sources))], aggr_repo_id=repo_id,
-                       roots=sources, aggr_root=merged)
+    aggregate_datasets(
+        repo_ids=[f"{repo_id}-part{i}" for i in range(len(sources))],
+        aggr_repo_id=repo_id,
+        roots=sources,
+        aggr_root=merged,
+    )
     old = sidecar(target, "old")
     if target.exists():
         os.replace(target, old)  # recovery puts it back if we die before the next line
@@ -249,9 +293,15 @@ def _collect_parallel(cfg: CollectConfig, path: Path, report, on_ready) -> tuple
         plan_file.write_text(json.dumps({"shards": [str(p) for p in shard_paths], "end": base + cfg.episodes}))
         ctx = mp.get_context("spawn")
         queue = ctx.Queue()
-        procs = [ctx.Process(target=_shard_main, name=f"mvd-collect-{k}",
-                             args=(cfg, shard_paths[k], f"{cfg.repo_id}-shard{k}", counts[k], starts[k], queue))
-                 for k in range(cfg.workers) if counts[k] > 0]
+        procs = [
+            ctx.Process(
+                target=_shard_main,
+                name=f"mvd-collect-{k}",
+                args=(cfg, shard_paths[k], f"{cfg.repo_id}-shard{k}", counts[k], starts[k], queue),
+            )
+            for k in range(cfg.workers)
+            if counts[k] > 0
+        ]
         for p in procs:
             p.start()
         on_ready()

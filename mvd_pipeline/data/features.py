@@ -7,12 +7,25 @@ action and reward by one step for the RSSM, which consumes (x_t, a_{t-1}, r_t).
 
 from __future__ import annotations
 
-IMAGE_PREFIX = "observation.images."
-STATE = "observation.state"
-ACTION = "action"
-REWARD = "next.reward"
-DONE = "next.done"  # terminated or truncated: the episode ended after this step
-TRUNCATED = "next.truncated"  # ended by the time limit only; Dreamer bootstraps through it
+# lerobot's own key names. DONE: terminated or truncated, the episode ended after this step;
+# TRUNCATED: ended by the time limit only, which Dreamer bootstraps through.
+from lerobot.utils.constants import ACTION, DONE, OBS_IMAGES, REWARD, TRUNCATED
+from lerobot.utils.constants import OBS_STATE as STATE
+
+IMAGE_PREFIX = OBS_IMAGES + "."
+
+__all__ = [
+    "ACTION",
+    "DONE",
+    "IMAGE_PREFIX",
+    "REWARD",
+    "STATE",
+    "TRUNCATED",
+    "dataset_features",
+    "image_key",
+    "schema_mismatch",
+    "views_of",
+]
 
 
 def image_key(view: str) -> str:
@@ -21,23 +34,34 @@ def image_key(view: str) -> str:
 
 def views_of(features: dict) -> list[str]:
     """Camera names of a dataset, in the order its features list them."""
-    return [k[len(IMAGE_PREFIX):] for k, ft in features.items()
-            if k.startswith(IMAGE_PREFIX) and ft.get("dtype") in ("video", "image")]
+    return [
+        k[len(IMAGE_PREFIX) :]
+        for k, ft in features.items()
+        if k.startswith(IMAGE_PREFIX) and ft.get("dtype") in ("video", "image")
+    ]
 
 
-def dataset_features(views: list[str] | tuple[str, ...], size: int, state_dim: int, action_dim: int,
-                     use_videos: bool, state_names: list[str] | None = None) -> dict:
+def dataset_features(
+    views: list[str] | tuple[str, ...],
+    size: int,
+    state_dim: int,
+    action_dim: int,
+    use_videos: bool,
+    state_names: list[str] | None = None,
+) -> dict:
     """state_names: one name per state dimension ("group.i", `TaskSpec.state_names`), or None."""
     if state_names is not None and len(state_names) != state_dim:
         raise ValueError(f"{len(state_names)} state names for a {state_dim}-dim state")
     image_dtype = "video" if use_videos else "image"
     features: dict = {
-        image_key(v): {"dtype": image_dtype, "shape": (size, size, 3),
-                       "names": ["height", "width", "channels"]}
+        image_key(v): {"dtype": image_dtype, "shape": (size, size, 3), "names": ["height", "width", "channels"]}
         for v in views
     }
-    features[STATE] = {"dtype": "float32", "shape": (state_dim,),
-                       "names": None if state_names is None else list(state_names)}
+    features[STATE] = {
+        "dtype": "float32",
+        "shape": (state_dim,),
+        "names": None if state_names is None else list(state_names),
+    }
     features[ACTION] = {"dtype": "float32", "shape": (action_dim,), "names": None}
     features[REWARD] = {"dtype": "float32", "shape": (1,), "names": None}
     features[DONE] = {"dtype": "bool", "shape": (1,), "names": None}
@@ -47,9 +71,11 @@ def dataset_features(views: list[str] | tuple[str, ...], size: int, state_dim: i
 
 def _signature(features: dict) -> dict[str, tuple[str, tuple[int, ...]]]:
     # lerobot adds its own bookkeeping columns and video info; compare only what we define.
-    return {k: (("visual" if ft["dtype"] in ("video", "image") else ft["dtype"]), tuple(ft["shape"]))
-            for k, ft in features.items()
-            if k.startswith(IMAGE_PREFIX) or k in (STATE, ACTION, REWARD, DONE, TRUNCATED)}
+    return {
+        k: (("visual" if ft["dtype"] in ("video", "image") else ft["dtype"]), tuple(ft["shape"]))
+        for k, ft in features.items()
+        if k.startswith(IMAGE_PREFIX) or k in (STATE, ACTION, REWARD, DONE, TRUNCATED)
+    }
 
 
 def schema_mismatch(existing: dict, wanted: dict, existing_fps: float, wanted_fps: float) -> str | None:

@@ -12,8 +12,7 @@ import os
 from pathlib import Path
 
 from mvd_pipeline.data.features import views_of
-from mvd_pipeline.data.writer import (check_metadata, is_lerobot_dataset, read_info, sidecar, spooled_files,
-                                      spool_dir)
+from mvd_pipeline.data.writer import check_metadata, is_lerobot_dataset, read_info, sidecar, spool_dir, spooled_files
 from mvd_pipeline.errors import UserError
 
 PROVENANCE = "meta/mvd_provenance.json"  # our collection log inside the dataset (lerobot ignores it)
@@ -28,8 +27,10 @@ def resolve_dataset_dir(root: Path | str, repo_id: str | None = None) -> Path:
     if repo_id and is_lerobot_dataset(root / repo_id):
         return root / repo_id
     where = root / repo_id if repo_id else root
-    raise UserError(f"{where} is not a LeRobot dataset (no meta/info.json); pass the dataset folder "
-                    "or the datasets root with --repo-id USER/NAME")
+    raise UserError(
+        f"{where} is not a LeRobot dataset (no meta/info.json); pass the dataset folder "
+        "or the datasets root with --repo-id USER/NAME"
+    )
 
 
 def read_provenance(path: Path) -> list[dict]:
@@ -65,9 +66,11 @@ def dataset_card_text(path: Path) -> str:
     if runs:
         lines += ["", "### How it was collected", ""]
         for run in runs:
-            lines.append(f"- `{run.get('command', 'mvd collect')}`: {run.get('episodes_added', '?')} episodes, "
-                         f"policy `{run.get('policy', '?')}`{_noise_text(run)}, seed {run.get('seed', '?')}, "
-                         f"mvd-pipeline {run.get('version', '?')}")
+            lines.append(
+                f"- `{run.get('command', 'mvd collect')}`: {run.get('episodes_added', '?')} episodes, "
+                f"policy `{run.get('policy', '?')}`{_noise_text(run)}, seed {run.get('seed', '?')}, "
+                f"mvd-pipeline {run.get('version', '?')}"
+            )
     return "\n".join(lines)
 
 
@@ -88,22 +91,28 @@ def _require_online(action: str) -> None:
     from huggingface_hub import constants
 
     if constants.HF_HUB_OFFLINE:
-        raise UserError(f"cannot {action}: the Hub is offline (HF_HUB_OFFLINE=1); unset HF_HUB_OFFLINE "
-                        "on a machine with network access")
+        raise UserError(
+            f"cannot {action}: the Hub is offline (HF_HUB_OFFLINE=1); unset HF_HUB_OFFLINE "
+            "on a machine with network access"
+        )
 
 
 def _network_error(action: str, error: Exception) -> UserError:
     cause = str(error).splitlines()[0] if str(error) else type(error).__name__
-    return UserError(f"cannot {action}: {type(error).__name__}: {cause}; check the network, the repo id "
-                     "and your token (`hf auth login`)")
+    return UserError(
+        f"cannot {action}: {type(error).__name__}: {cause}; check the network, the repo id "
+        "and your token (`hf auth login`)"
+    )
 
 
 def push_dataset(root: Path | str, repo_id: str, private: bool = False) -> str:
     """Upload a local dataset with lerobot's `push_to_hub` and a card that says what it holds."""
     path = resolve_dataset_dir(root, repo_id)
     if spooled_files(spool_dir(path)) or sidecar(path, "txn").exists():
-        raise UserError(f"{path} has unfinished writes from an interrupted run; run the same `mvd collect` "
-                        "again (it finishes them) before pushing")
+        raise UserError(
+            f"{path} has unfinished writes from an interrupted run; run the same `mvd collect` "
+            "again (it finishes them) before pushing"
+        )
     check_metadata(path)  # before any network: a damaged file is named here, not deep in lerobot
     _require_online(f"push {repo_id}")
     from huggingface_hub import get_token
@@ -116,8 +125,13 @@ def push_dataset(root: Path | str, repo_id: str, private: bool = False) -> str:
     info = read_info(path)
     tags = ["mvd-pipeline", "multi-view"] + [f"view:{v}" for v in views_of(info["features"])]
     try:
-        dataset.push_to_hub(tags=tags, private=private, dataset_description=dataset_card_text(path),
-                            paper=PAPER, allow_patterns=["meta/**", "data/**", "videos/**"])
+        dataset.push_to_hub(
+            tags=tags,
+            private=private,
+            dataset_description=dataset_card_text(path),
+            paper=PAPER,
+            allow_patterns=["meta/**", "data/**", "videos/**"],
+        )
     except UserError:
         raise
     except Exception as e:  # noqa: BLE001 - every Hub failure becomes one line

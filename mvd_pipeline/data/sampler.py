@@ -32,7 +32,7 @@ from __future__ import annotations
 import queue
 import threading
 import warnings
-from typing import Iterator
+from collections.abc import Iterator
 
 import numpy as np
 import torch
@@ -53,9 +53,17 @@ class SequenceSampler:
     Use as an iterator (endless) or call `sample()`; `close()` (or `with`) stops the thread.
     """
 
-    def __init__(self, cache: EpisodeCache, batch_size: int, seq_len: int, seed: int = 0,
-                 device: str | torch.device = "cpu", prefetch: int = 2, episodes=None,
-                 view_mask: bool = False):
+    def __init__(
+        self,
+        cache: EpisodeCache,
+        batch_size: int,
+        seq_len: int,
+        seed: int = 0,
+        device: str | torch.device = "cpu",
+        prefetch: int = 2,
+        episodes=None,
+        view_mask: bool = False,
+    ):
         for name, value in (("batch size", batch_size), ("sequence length", seq_len)):
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                 raise UserError(f"{name} must be a positive whole number, not {value!r}")
@@ -86,8 +94,10 @@ class SequenceSampler:
         subset = np.asarray(list(episodes), np.int64).reshape(-1)
         bad = subset[(subset < 0) | (subset >= self.cache.num_episodes)]
         if bad.size:
-            raise UserError(f"episode index {int(bad[0])} is out of range; the cache holds "
-                            f"{self.cache.num_episodes} episodes (0..{self.cache.num_episodes - 1})")
+            raise UserError(
+                f"episode index {int(bad[0])} is out of range; the cache holds "
+                f"{self.cache.num_episodes} episodes (0..{self.cache.num_episodes - 1})"
+            )
         if subset.size == 0:
             raise UserError("the episode subset is empty; pass at least one episode index")
         return np.unique(subset)
@@ -101,13 +111,19 @@ class SequenceSampler:
         chosen = np.arange(len(lengths)) if self._subset is None else self._subset
         long_enough = chosen[lengths[chosen] >= self.seq_len]
         if long_enough.size == 0:
-            raise UserError(f"all {chosen.size} episodes are shorter than the sequence length "
-                            f"{self.seq_len} (longest {int(lengths[chosen].max())} steps); use a shorter "
-                            "sequence length or longer episodes")
+            raise UserError(
+                f"all {chosen.size} episodes are shorter than the sequence length "
+                f"{self.seq_len} (longest {int(lengths[chosen].max())} steps); use a shorter "
+                "sequence length or longer episodes"
+            )
         if warn and long_enough.size < chosen.size:
             short = chosen.size - long_enough.size
-            warnings.warn(f"{short} of {chosen.size} episodes are shorter than the sequence length "
-                          f"{self.seq_len} and are left out", UserWarning, stacklevel=3)
+            warnings.warn(
+                f"{short} of {chosen.size} episodes are shorter than the sequence length "
+                f"{self.seq_len} and are left out",
+                UserWarning,
+                stacklevel=3,
+            )
         self._episodes = long_enough  # eligible episode indices
         self._ep_starts = starts[long_enough]
         counts = lengths[long_enough] - self.seq_len + 1
@@ -188,8 +204,12 @@ class SequenceSampler:
         is_first = frame_index == 0
         is_terminal = torch.from_numpy((done == 1) & (truncated == 0))
         batch = {
-            "images": images.view(images.shape), "action": action, "reward": reward, "is_first": is_first,
-            "is_terminal": is_terminal, "episode_index": torch.from_numpy(episodes.copy()),
+            "images": images.view(images.shape),
+            "action": action,
+            "reward": reward,
+            "is_first": is_first,
+            "is_terminal": is_terminal,
+            "episode_index": torch.from_numpy(episodes.copy()),
             "frame_index": frame_index,
         }
         if self.view_mask:
@@ -247,7 +267,7 @@ class SequenceSampler:
             self._thread = None
             self._queue = None
 
-    def __enter__(self) -> "SequenceSampler":
+    def __enter__(self) -> SequenceSampler:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -35,8 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from mvd_pipeline.data.episodes import EpisodeRecord
-from mvd_pipeline.data.features import (ACTION, DONE, REWARD, STATE, TRUNCATED, image_key,
-                                        schema_mismatch, views_of)
+from mvd_pipeline.data.features import ACTION, DONE, REWARD, STATE, TRUNCATED, image_key, schema_mismatch, views_of
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.locks import hold_exclusive
 from mvd_pipeline.signals import die_with_parent, leave_stops_to_parent
@@ -75,9 +74,11 @@ def is_lerobot_dataset(path: Path) -> bool:
 
 def _damaged(file: Path, reason: str) -> UserError:
     dataset = file.parent.parent if file.parent.name == "meta" else file.parents[3]
-    return UserError(f"dataset metadata file {file} is damaged ({reason}), so lerobot cannot open {dataset}; "
-                     "restore the file (from a copy, or pull the dataset again with `mvd pull`), or use another "
-                     "--repo-id / dataset")
+    return UserError(
+        f"dataset metadata file {file} is damaged ({reason}), so lerobot cannot open {dataset}; "
+        "restore the file (from a copy, or pull the dataset again with `mvd pull`), or use another "
+        "--repo-id / dataset"
+    )
 
 
 def _read_json_object(file: Path) -> dict:
@@ -106,8 +107,11 @@ def committed_info(path: Path) -> dict:
     """info.json as last committed: during a half-written session (a writer was killed), the snapshot that
     the next writer restores, since lerobot rewrites info.json in place."""
     saved = sidecar(path, "txn") / "meta__info.json"
-    return _read_json_object(saved) if (sidecar(path, "txn") / "files.json").is_file() and saved.is_file() \
+    return (
+        _read_json_object(saved)
+        if (sidecar(path, "txn") / "files.json").is_file() and saved.is_file()
         else read_info(path)
+    )
 
 
 def check_metadata(path: Path) -> None:
@@ -132,12 +136,6 @@ def check_metadata(path: Path) -> None:
                 raise _damaged(file, f"not a readable parquet file: {first}") from None
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def _rmtree(path: Path) -> None:
     """Remove a folder so that a kill half-way never leaves it looking complete."""
     if path.exists():
@@ -160,18 +158,32 @@ def save_spooled_episode(directory: Path, seq: int, episode: EpisodeRecord) -> P
     tmp = directory / f".ep-{seq:09d}.npz.tmp"
     arrays = {f"image.{v}": frames for v, frames in episode.images.items()}
     with open(tmp, "wb") as f:
-        np.savez(f, state=episode.state, action=episode.action, reward=episode.reward,
-                 done=episode.done, truncated=episode.truncated, seed=np.int64(episode.seed),
-                 **arrays)
+        np.savez(
+            f,
+            state=episode.state,
+            action=episode.action,
+            reward=episode.reward,
+            done=episode.done,
+            truncated=episode.truncated,
+            seed=np.int64(episode.seed),
+            **arrays,
+        )
     os.replace(tmp, final)
     return final
 
 
 def load_spooled_episode(file: Path) -> EpisodeRecord:
     with np.load(file, allow_pickle=False) as z:
-        images = {k[len("image."):]: z[k] for k in z.files if k.startswith("image.")}
-        return EpisodeRecord(images=images, state=z["state"], action=z["action"], reward=z["reward"],
-                             done=z["done"], truncated=z["truncated"], seed=int(z["seed"]))
+        images = {k[len("image.") :]: z[k] for k in z.files if k.startswith("image.")}
+        return EpisodeRecord(
+            images=images,
+            state=z["state"],
+            action=z["action"],
+            reward=z["reward"],
+            done=z["done"],
+            truncated=z["truncated"],
+            seed=int(z["seed"]),
+        )
 
 
 def spooled_files(directory: Path) -> list[Path]:
@@ -216,20 +228,25 @@ class DatasetWriter:
             raise UserError(f"dataset folder {parent} is not writable; choose a writable --root")
 
     def _lock(self) -> None:
-        self._lock_file = hold_exclusive(sidecar(self.path, "lock"), f"another mvd process is writing {self.path}",
-                                         "wait for it to finish")
+        self._lock_file = hold_exclusive(
+            sidecar(self.path, "lock"), f"another mvd process is writing {self.path}", "wait for it to finish"
+        )
 
     def _check_existing(self) -> None:
         if self.path.exists() and not is_lerobot_dataset(self.path):
-            raise UserError(f"{self.path} exists but is not a LeRobot dataset (no meta/info.json); "
-                            "choose another --repo-id or --root")
+            raise UserError(
+                f"{self.path} exists but is not a LeRobot dataset (no meta/info.json); "
+                "choose another --repo-id or --root"
+            )
         if is_lerobot_dataset(self.path):
             check_metadata(self.path)
             info = read_info(self.path)
             problem = schema_mismatch(info["features"], self.spec.features, info["fps"], self.spec.fps)
             if problem:
-                raise UserError(f"cannot append to {self.path}: {problem}; use another --repo-id for "
-                                "this task/size/storage, or remove the old dataset")
+                raise UserError(
+                    f"cannot append to {self.path}: {problem}; use another --repo-id for "
+                    "this task/size/storage, or remove the old dataset"
+                )
 
     def recover(self) -> None:
         """Undo a half-written session and drop a half-built new dataset (we hold the lock)."""
@@ -282,9 +299,13 @@ class DatasetWriter:
             self._dataset = LeRobotDataset.resume(self.spec.repo_id, root=self.path)
         else:
             self._dataset = LeRobotDataset.create(
-                self.spec.repo_id, fps=self.spec.fps, features=self.spec.features,
-                root=sidecar(self.path, "new"), robot_type=self.spec.robot_type,
-                use_videos=self.spec.use_videos)
+                self.spec.repo_id,
+                fps=self.spec.fps,
+                features=self.spec.features,
+                root=sidecar(self.path, "new"),
+                robot_type=self.spec.robot_type,
+                use_videos=self.spec.use_videos,
+            )
 
     def _commit(self) -> None:
         self._dataset.finalize()
@@ -313,9 +334,9 @@ class DatasetWriter:
             frame = {image_key(v): episode.images[v][t] for v in views}
             frame[STATE] = episode.state[t]
             frame[ACTION] = episode.action[t]
-            frame[REWARD] = episode.reward[t:t + 1]
-            frame[DONE] = episode.done[t:t + 1]
-            frame[TRUNCATED] = episode.truncated[t:t + 1]
+            frame[REWARD] = episode.reward[t : t + 1]
+            frame[DONE] = episode.done[t : t + 1]
+            frame[TRUNCATED] = episode.truncated[t : t + 1]
             frame["task"] = self.spec.task
             ds.add_frame(frame)
         ds.save_episode(parallel_encoding=False)  # one process per camera costs more than it saves at 64x64
@@ -417,8 +438,12 @@ class BackgroundDatasetWriter:
         ctx = mp.get_context("spawn")  # no fork of a process that holds GL contexts
         self._inbox = ctx.Queue()
         self._outbox = ctx.Queue()
-        self._process = ctx.Process(target=_writer_main, args=(spec, commit_every, self._inbox, self._outbox),
-                                    daemon=True, name="mvd-dataset-writer")
+        self._process = ctx.Process(
+            target=_writer_main,
+            args=(spec, commit_every, self._inbox, self._outbox),
+            daemon=True,
+            name="mvd-dataset-writer",
+        )
         self._process.start()
         self.saved = 0  # episodes written into the dataset by this writer (replayed ones included)
         self.final_total: int | None = None
@@ -480,7 +505,7 @@ class BackgroundDatasetWriter:
             self._process.join()
         return self.final_total
 
-    def __enter__(self) -> "BackgroundDatasetWriter":
+    def __enter__(self) -> BackgroundDatasetWriter:
         return self
 
     def __exit__(self, *exc) -> None:

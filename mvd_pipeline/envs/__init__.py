@@ -30,7 +30,6 @@ __all__ = [
     "get_task_spec",
     "make_env",
     "resolve_views",
-    "task_names",
 ]
 
 MIN_SIZE = 16
@@ -49,9 +48,20 @@ _LIFT_DT = 0.05  # robosuite control_freq=20 Hz (25 physics substeps of 2 ms ins
 # cube_quat (4), gripper_to_cube = gripper_to_cube_pos (3).
 _REACHER_STATE = (("arm_angles", 2), ("to_target", 2), ("velocity", 2))
 _PENDULUM_STATE = (("orientation", 2), ("velocity", 1))
-_LIFT_STATE = (("joint_pos", 7), ("joint_pos_cos", 7), ("joint_pos_sin", 7), ("joint_vel", 7), ("eef_pos", 3),
-               ("eef_quat", 4), ("eef_quat_site", 4), ("gripper", 2), ("gripper_vel", 2), ("cube_pos", 3),
-               ("cube_quat", 4), ("gripper_to_cube", 3))
+_LIFT_STATE = (
+    ("joint_pos", 7),
+    ("joint_pos_cos", 7),
+    ("joint_pos_sin", 7),
+    ("joint_vel", 7),
+    ("eef_pos", 3),
+    ("eef_quat", 4),
+    ("eef_quat_site", 4),
+    ("gripper", 2),
+    ("gripper_vel", 2),
+    ("cube_pos", 3),
+    ("cube_quat", 4),
+    ("gripper_to_cube", 3),
+)
 
 TASKS: dict[str, TaskSpec] = {
     spec.name: spec
@@ -139,10 +149,6 @@ TASK_SIMULATOR: dict[str, str] = {
 }
 
 
-def task_names() -> list[str]:
-    return list(TASKS)
-
-
 def get_task_spec(name: str) -> TaskSpec:
     try:
         return TASKS[name]
@@ -158,14 +164,10 @@ def resolve_views(spec: TaskSpec, views: Sequence[str] | str | None) -> tuple[st
         views = [v.strip() for v in views.split(",") if v.strip()]
     views = tuple(views)
     if not views:
-        raise UserError(
-            f"no views given for task {spec.name!r}; name at least one of: {', '.join(spec.views)}"
-        )
+        raise UserError(f"no views given for task {spec.name!r}; name at least one of: {', '.join(spec.views)}")
     unknown = [v for v in views if v not in spec.views]
     if unknown:
-        raise UserError(
-            f"task {spec.name!r} has no view {unknown[0]!r}; its views are: {', '.join(spec.views)}"
-        )
+        raise UserError(f"task {spec.name!r} has no view {unknown[0]!r}; its views are: {', '.join(spec.views)}")
     if len(set(views)) != len(views):
         raise UserError(f"view names repeat in {list(views)}; name each view of {spec.name!r} once")
     return views

@@ -41,7 +41,8 @@ class ReacherExpert(_FeedbackExpert):
         s = self.env.expert_state()
         q, qdot = s["position"], s["velocity"]
         finger = _ARM * np.array([np.cos(q[0]), np.sin(q[0])]) + _HAND * np.array(
-            [np.cos(q[0] + q[1]), np.sin(q[0] + q[1])])
+            [np.cos(q[0] + q[1]), np.sin(q[0] + q[1])]
+        )
         target = finger + s["to_target"]  # the shoulder is at the origin
         reach = np.clip(np.linalg.norm(target), 1e-3, _ARM + _HAND - 1e-3)
         cos_elbow = (reach**2 - _ARM**2 - _HAND**2) / (2 * _ARM * _HAND)

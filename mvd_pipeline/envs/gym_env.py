@@ -50,11 +50,6 @@ class MultiViewGymEnv(gym.Env):
         self._last: StepResult | None = None
 
     @property
-    def unwrapped_env(self):
-        """The underlying `MultiViewEnv`."""
-        return self._env
-
-    @property
     def views(self) -> tuple[str, ...]:
         return self._env.views
 

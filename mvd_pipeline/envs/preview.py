@@ -33,8 +33,9 @@ def contact_sheet(task: str, *, views=None, size: int = 64, steps: int = 40, eve
 
 
 def main(argv=None) -> Path:
-    import mvd_pipeline  # noqa: F401  (MUJOCO_GL before mujoco)
     from PIL import Image
+
+    import mvd_pipeline  # noqa: F401  (MUJOCO_GL before mujoco)
 
     p = argparse.ArgumentParser(description="Save a PNG of a task's camera views over time.")
     p.add_argument("task")

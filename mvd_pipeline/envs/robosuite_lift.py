@@ -77,7 +77,6 @@ def _make_lift_class():
 
 class LiftMultiViewEnv(SimulatorEnvBase):
     def __init__(self, spec: TaskSpec, *, size: int, action_repeat: int, seed: int, views, episode_steps: int):
-        import robosuite
         import robosuite.macros as macros
         from robosuite import load_composite_controller_config
 
@@ -111,7 +110,10 @@ class LiftMultiViewEnv(SimulatorEnvBase):
         self._data = self._env.sim.data._data
         self._cameras = {v: _CAMERAS[v][0] for v in self.views}
         self._renderer = CameraRenderer(
-            self._model, size, list(self._cameras.values()), hide_geom_groups=(_COLLISION_GEOM_GROUP,),
+            self._model,
+            size,
+            list(self._cameras.values()),
+            hide_geom_groups=(_COLLISION_GEOM_GROUP,),
             reflections=False,  # only the table legs reflect; skipping the mirror pass halves the cost
         )
         low, high = self._env.action_spec

@@ -8,7 +8,8 @@ Acting (finetune / eval), one environment step at a time:
     pictures = agent.decode(state)                                           # (B, V, 3, H, W) in [0, 1]
 
 Training: `Learner(agent).update(batch) -> dict[str, float]`. The learner owns the Adam
-optimisers (model; the picture decoder of decoder-free methods; actor; critic); `Learner.state_dict()` holds only the agent's and the optimisers' own state dicts
+optimisers (model; the picture decoder of decoder-free methods; actor; critic); `Learner.state_dict()`
+holds only the agent's and the optimisers' own state dicts
 (tensors, numbers and lists), so a checkpoint stage can write the tensors with safetensors and the
 rest as JSON.
 """

@@ -118,7 +118,7 @@ def random_shift(images: torch.Tensor, pad: int) -> torch.Tensor:
     n, c, h, w = images.shape
     padded = F.pad(images, (pad, pad, pad, pad), mode="replicate")
     shift = torch.randint(0, 2 * pad + 1, (n, 2), device=images.device)
-    rows = (torch.arange(h, device=images.device)[None] + shift[:, :1])  # (N, H)
-    cols = (torch.arange(w, device=images.device)[None] + shift[:, 1:])  # (N, W)
+    rows = torch.arange(h, device=images.device)[None] + shift[:, :1]  # (N, H)
+    cols = torch.arange(w, device=images.device)[None] + shift[:, 1:]  # (N, W)
     padded = padded.gather(2, rows[:, None, :, None].expand(n, c, h, w + 2 * pad))
     return padded.gather(3, cols[:, None, None, :].expand(n, c, h, w))

@@ -40,9 +40,7 @@ def fuse_gaussian_experts(
     return fused_mean, fused_std
 
 
-def fuse_categorical_experts(
-    probs: torch.Tensor, mask: torch.Tensor | None = None, check: bool = True
-) -> torch.Tensor:
+def fuse_categorical_experts(probs: torch.Tensor, mask: torch.Tensor | None = None, check: bool = True) -> torch.Tensor:
     """Average of class probabilities over V experts, on (..., V, N, C) tensors (the paper's V2 rule)."""
     if mask is None:
         return probs.mean(dim=-3)

@@ -28,18 +28,42 @@ class Method:
     latent: str
     objective: str
     view_fusion: str
+    label: str  # as the paper's Table 1 prints it
     summary: str
 
+    @property
+    def multi_view(self) -> bool:
+        return self.view_fusion == "poe"
 
+
+# In the paper's Table 1 column order (the reproduced table prints them so).
 METHODS: dict[str, Method] = {
     m.name: m
     for m in (
-        Method("dreamer", "gaussian", "reconstruction", "stack", "Dreamer: Gaussian RSSM, pixel reconstruction"),
-        Method("dreamerv2", "categorical", "reconstruction", "stack", "DreamerV2: categorical RSSM, reconstruction"),
-        Method("dreaming", "gaussian", "contrastive", "stack", "Dreaming: decoder-free InfoNCE with crops"),
-        Method("dreamingv2", "categorical", "contrastive", "stack", "DreamingV2: categorical Dreaming"),
-        Method("mvdreaming", "gaussian", "multiview_contrastive", "poe", "Multi-View Dreaming: Gaussian PoE"),
-        Method("mvdreamingv2", "categorical", "multiview_contrastive", "poe", "Multi-View DreamingV2: averaged probs"),
+        Method(
+            "mvdreaming", "gaussian", "multiview_contrastive", "poe", "MVDreaming", "Multi-View Dreaming: Gaussian PoE"
+        ),
+        Method(
+            "mvdreamingv2",
+            "categorical",
+            "multiview_contrastive",
+            "poe",
+            "MVDreamingV2",
+            "Multi-View DreamingV2: averaged probs",
+        ),
+        Method(
+            "dreamer", "gaussian", "reconstruction", "stack", "Dreamer", "Dreamer: Gaussian RSSM, pixel reconstruction"
+        ),
+        Method(
+            "dreamerv2",
+            "categorical",
+            "reconstruction",
+            "stack",
+            "DreamerV2",
+            "DreamerV2: categorical RSSM, reconstruction",
+        ),
+        Method("dreaming", "gaussian", "contrastive", "stack", "Dreaming", "Dreaming: decoder-free InfoNCE with crops"),
+        Method("dreamingv2", "categorical", "contrastive", "stack", "DreamingV2", "DreamingV2: categorical Dreaming"),
     )
 }
 
@@ -54,7 +78,7 @@ def get_method(name: str) -> Method:
 def min_views(method: str) -> int:
     """Cameras a method needs to be trained: multi-view (PoE) methods fuse at least two. A trained
     model still acts with fewer (the missing-camera study masks views out of the fusion)."""
-    return 2 if get_method(method).view_fusion == "poe" else 1
+    return 2 if get_method(method).multi_view else 1
 
 
 def method_config(method: str, config: AgentConfig | None = None) -> AgentConfig:

@@ -126,7 +126,11 @@ class WorldModel(nn.Module):
             embed = self.encoder(x)
         embed = embed.reshape(b, t, self.experts, -1)
         mask = self.expert_mask(view_mask)
-        fusion_mask = self.dropout_mask(mask, b, t, device) if (self.training and c.view_dropout > 0 and not self.stacked) else mask
+        fusion_mask = (
+            self.dropout_mask(mask, b, t, device)
+            if (self.training and c.view_dropout > 0 and not self.stacked)
+            else mask
+        )
         h, z, post, prior = self.rssm.observe(embed, action, is_first, fusion_mask)
         feat = self.feat(h, z)
         latent = self.rssm.latent
@@ -141,7 +145,9 @@ class WorldModel(nn.Module):
         }
         loss = c.kl_scale * kl_loss + c.reward_loss_scale * reward_loss
         if self.continue_head is not None:
-            target = 1.0 - batch["is_terminal"].to(device).float() if "is_terminal" in batch else torch.ones_like(reward)
+            target = (
+                1.0 - batch["is_terminal"].to(device).float() if "is_terminal" in batch else torch.ones_like(reward)
+            )
             logits = self.continue_head(feat).squeeze(-1).float()
             cont_loss = nn.functional.binary_cross_entropy_with_logits(logits, target)
             metrics["continue_loss"] = cont_loss
@@ -168,8 +174,10 @@ class WorldModel(nn.Module):
             metrics["nce_accuracy"] = accuracy[0]
             nce_loss = nce[0]
             if c.nce_anchor != "fused" and self.experts > 1:
-                view_feat = self.feat(h.unsqueeze(2).expand(-1, -1, self.experts, -1),
-                                      latent.sample(self.rssm.expert_posteriors(h, embed)))
+                view_feat = self.feat(
+                    h.unsqueeze(2).expand(-1, -1, self.experts, -1),
+                    latent.sample(self.rssm.expert_posteriors(h, embed)),
+                )
                 view_nce, view_accuracy = self.contrastive_head.per_view_loss(view_feat, crop_embed, mask)
                 metrics["nce_per_view"] = view_nce
                 metrics["nce_per_view_accuracy"] = view_accuracy
@@ -183,8 +191,12 @@ class WorldModel(nn.Module):
         metrics["model_loss"] = loss  # the representation loss proper (the probe below is apart)
         if self.contrastive and (c.probe_decoder if probe_decoder is None else probe_decoder):
             k = t * (min(b, c.probe_decoder_sequences) if c.probe_decoder_sequences > 0 else b)  # leading steps
-            decoder_loss = image_log_loss(self.decoder(feat.detach().reshape(steps, -1)[:k]), target[:k], v,
-                                          None if pixel_mask is None else pixel_mask[:k])
+            decoder_loss = image_log_loss(
+                self.decoder(feat.detach().reshape(steps, -1)[:k]),
+                target[:k],
+                v,
+                None if pixel_mask is None else pixel_mask[:k],
+            )
             metrics["decoder_loss"] = decoder_loss
             loss = loss + decoder_loss  # its gradient reaches only the decoder (detached input)
         return loss, metrics, h, z

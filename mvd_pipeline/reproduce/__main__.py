@@ -19,15 +19,23 @@ from mvd_pipeline.signals import interrupted_exit_code, stop_on_sigterm
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m mvd_pipeline.reproduce", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="python -m mvd_pipeline.reproduce",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("--profile", default="paper", help="paper (GPU, paper-size) or smoke (tiny, CPU minutes)")
     p.add_argument("--jobs", type=int, default=1, help="runs in parallel (each stage is its own process)")
-    p.add_argument("--cells", nargs="*", default=None,
-                   help="cell names or globs (e.g. 'pendulum_dual_*' lift_dreamer); default: all")
+    p.add_argument(
+        "--cells",
+        nargs="*",
+        default=None,
+        help="cell names or globs (e.g. 'pendulum_dual_*' lift_dreamer); default: all",
+    )
     p.add_argument("--results", type=Path, default=Path("results"), help="results root; outputs in RESULTS/PROFILE")
-    p.add_argument("--aggregate-only", action="store_true", help="only rebuild the tables and figures from "
-                                                                   "the runs on disk")
+    p.add_argument(
+        "--aggregate-only", action="store_true", help="only rebuild the tables and figures from the runs on disk"
+    )
     p.add_argument("--list", action="store_true", help="print the cells and their budgets, run nothing")
     p.add_argument("--no-progress", action="store_true", help="no live progress bars (events are still printed)")
     return p
@@ -46,9 +54,11 @@ def main(argv: list[str] | None = None) -> int:
         results = args.results / args.profile
         if args.list:
             for c in cells:
-                print(f"{c.name:30s} task={c.task:14s} method={c.method:13s} seeds={c.seeds} "
-                      f"collect={c.collect_episodes} pretrain_steps={c.pretrain_steps} env_steps={c.env_steps} "
-                      f"episode_steps={c.episode_steps or 'task'} eval_episodes={c.eval_episodes}")
+                print(
+                    f"{c.name:30s} task={c.task:14s} method={c.method:13s} seeds={c.seeds} "
+                    f"collect={c.collect_episodes} pretrain_steps={c.pretrain_steps} env_steps={c.env_steps} "
+                    f"episode_steps={c.episode_steps or 'task'} eval_episodes={c.eval_episodes}"
+                )
             return 0
         # The table always covers every cell of the profile; --cells only chooses what runs now.
         all_cells = load_cells(args.profile) if args.cells else cells
@@ -65,10 +75,11 @@ def main(argv: list[str] | None = None) -> int:
                 aggregate(results, all_cells, args.profile)
 
         stop_on_sigterm()
-        orchestrator = Orchestrator(results, cells, jobs=args.jobs, progress=not args.no_progress,
-                                    on_finished=refresh)
-        console.print(f"reproduce Table 1, profile {args.profile}: {len(cells)} cells, "
-                      f"{len(orchestrator.runs())} runs, {args.jobs} at a time -> {results}")
+        orchestrator = Orchestrator(results, cells, jobs=args.jobs, progress=not args.no_progress, on_finished=refresh)
+        console.print(
+            f"reproduce Table 1, profile {args.profile}: {len(cells)} cells, "
+            f"{len(orchestrator.runs())} runs, {args.jobs} at a time -> {results}"
+        )
         interrupted = False
         try:
             outcomes = orchestrator.run()
@@ -78,8 +89,9 @@ def main(argv: list[str] | None = None) -> int:
         print((results / "table1.md").read_text(), flush=True)
         failed = summary["failed"]
         for f in failed:
-            console.print(f"[red]failed[/] {f['cell']} seed {f['seed']} in {f['stage']} (exit {f['returncode']}): "
-                          f"{f['log']}")
+            console.print(
+                f"[red]failed[/] {f['cell']} seed {f['seed']} in {f['stage']} (exit {f['returncode']}): {f['log']}"
+            )
         console.print(f"outputs in {results}: table1.md, table1.tex, curves_*.png, reconstruction_*.png, summary.json")
         if interrupted:
             return interrupted_exit_code()

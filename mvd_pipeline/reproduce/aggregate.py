@@ -11,13 +11,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
-from mvd_pipeline.reproduce.cells import (METHOD_LABELS, METHODS, MULTI_VIEW_METHODS, PAPER, ROWS, Cell,
-                                          table_order)
-from mvd_pipeline.reproduce.layout import (RunPaths, read_json, save_figure_atomic, write_json_atomic,
-                                           write_text_atomic)
+from mvd_pipeline.reproduce.cells import METHOD_LABELS, METHODS, MULTI_VIEW_METHODS, PAPER, ROWS, Cell, table_order
+from mvd_pipeline.reproduce.layout import RunPaths, read_json, save_figure_atomic, write_json_atomic, write_text_atomic
 
 PAPER_CITATION = "Kinose et al. 2022, Multi-View Dreaming, Table 1"
 
@@ -145,8 +143,14 @@ def table_rows(cells: list[CellResult]) -> list[dict]:
             if c is None:
                 ours[method] = {"kind": "absent"}
             elif c.scores:
-                ours[method] = {"kind": "value", "mean": c.mean, "std": c.std, "seeds": len(c.scores),
-                                "planned": c.seeds_planned, "failed": len(c.failed)}
+                ours[method] = {
+                    "kind": "value",
+                    "mean": c.mean,
+                    "std": c.std,
+                    "seeds": len(c.scores),
+                    "planned": c.seeds_planned,
+                    "failed": len(c.failed),
+                }
             elif c.failed:
                 ours[method] = {"kind": "failed", "failed": len(c.failed), "planned": c.seeds_planned}
             else:
@@ -158,8 +162,16 @@ def table_rows(cells: list[CellResult]) -> list[dict]:
             continue
         best_ours = _best({m: v.get("mean") for m, v in ours.items() if v["kind"] == "value"})
         best_paper = _best({m: _paper_float(p) for m, p in paper.items() if p not in ("absent", None)})
-        rows.append({"task": task, "label": ROWS.get(task, task), "ours": ours, "paper": paper,
-                     "best_ours": sorted(best_ours), "best_paper": sorted(best_paper)})
+        rows.append(
+            {
+                "task": task,
+                "label": ROWS.get(task, task),
+                "ours": ours,
+                "paper": paper,
+                "best_ours": sorted(best_ours),
+                "best_paper": sorted(best_paper),
+            }
+        )
     return rows
 
 
@@ -200,23 +212,34 @@ def _bold(text: str, on: bool, tex: bool) -> str:
 
 
 def _caption(profile: str, seeds: int, eval_episodes: int) -> str:
-    return (f"Final evaluation return, mean ± std over {seeds} seed(s) of each seed's mean over "
-            f"{eval_episodes} evaluation episodes (profile `{profile}`); bold = best of the row. "
-            f"Rows *paper*: {PAPER_CITATION}, as printed (bold = the paper's best).")
+    return (
+        f"Final evaluation return, mean ± std over {seeds} seed(s) of each seed's mean over "
+        f"{eval_episodes} evaluation episodes (profile `{profile}`); bold = best of the row. "
+        f"Rows *paper*: {PAPER_CITATION}, as printed (bold = the paper's best)."
+    )
 
 
 def render_markdown(rows: list[dict], methods: list[str], profile: str, seeds: int, eval_episodes: int) -> str:
     head = "| Task | | " + " | ".join(METHOD_LABELS.get(m, m) for m in methods) + " |"
-    lines = [f"# Table 1 ({profile} profile)", "", _caption(profile, seeds, eval_episodes), "", head,
-             "|---|---|" + "---|" * len(methods)]
+    lines = [
+        f"# Table 1 ({profile} profile)",
+        "",
+        _caption(profile, seeds, eval_episodes),
+        "",
+        head,
+        "|---|---|" + "---|" * len(methods),
+    ]
     for row in rows:
         ours = [_bold(_fmt_ours(row["ours"][m], False), m in row["best_ours"], False) for m in methods]
         paper = [_bold(_fmt_paper(row["paper"][m], False), m in row["best_paper"], False) for m in methods]
         lines.append(f"| {row['label']} | ours | " + " | ".join(ours) + " |")
         lines.append("| | paper | " + " | ".join(paper) + " |")
     if profile != "paper":
-        lines += ["", f"The `{profile}` profile runs tiny models for minutes: its returns test the code path and "
-                      "say nothing about the methods."]
+        lines += [
+            "",
+            f"The `{profile}` profile runs tiny models for minutes: its returns test the code path and "
+            "say nothing about the methods.",
+        ]
     return "\n".join(lines) + "\n"
 
 
@@ -226,13 +249,23 @@ def _tex_escape(text: str) -> str:
 
 def render_latex(rows: list[dict], methods: list[str], profile: str, seeds: int, eval_episodes: int) -> str:
     cols = "ll" + "c" * len(methods)
-    caption = (f"Final evaluation return, mean $\\pm$ std over {seeds} seed(s) of each seed's mean over "
-               f"{eval_episodes} evaluation episodes (profile \\texttt{{{_tex_escape(profile)}}}); bold: best of "
-               f"the row. Rows \\emph{{paper}}: {PAPER_CITATION}, as printed.")
-    lines = [r"% Generated by python -m mvd_pipeline.reproduce; needs \usepackage{booktabs}.",
-             r"\begin{table*}[ht]", r"\centering", rf"\caption{{{caption}}}", r"\label{tab:table1-" +
-             _tex_escape(profile) + "}", r"\begin{small}", rf"\begin{{tabular}}{{{cols}}}", r"\toprule",
-             " & & " + " & ".join(METHOD_LABELS.get(m, _tex_escape(m)) for m in methods) + r" \\", r"\midrule"]
+    caption = (
+        f"Final evaluation return, mean $\\pm$ std over {seeds} seed(s) of each seed's mean over "
+        f"{eval_episodes} evaluation episodes (profile \\texttt{{{_tex_escape(profile)}}}); bold: best of "
+        f"the row. Rows \\emph{{paper}}: {PAPER_CITATION}, as printed."
+    )
+    lines = [
+        r"% Generated by python -m mvd_pipeline.reproduce; needs \usepackage{booktabs}.",
+        r"\begin{table*}[ht]",
+        r"\centering",
+        rf"\caption{{{caption}}}",
+        r"\label{tab:table1-" + _tex_escape(profile) + "}",
+        r"\begin{small}",
+        rf"\begin{{tabular}}{{{cols}}}",
+        r"\toprule",
+        " & & " + " & ".join(METHOD_LABELS.get(m, _tex_escape(m)) for m in methods) + r" \\",
+        r"\midrule",
+    ]
     for i, row in enumerate(rows):
         ours = [_bold(_tex_escape(_fmt_ours(row["ours"][m], True)), m in row["best_ours"], True) for m in methods]
         paper = [_bold(_fmt_paper(row["paper"][m], True), m in row["best_paper"], True) for m in methods]
@@ -276,15 +309,16 @@ def plot_curves(results: list[CellResult], task: str, path: Path, profile: str) 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    cells = sorted([c for c in results if c.task == task and c.curves],
-                   key=lambda c: table_order(c.name, c.task, c.method))
+    cells = sorted(
+        [c for c in results if c.task == task and c.curves], key=lambda c: table_order(c.name, c.task, c.method)
+    )
     if not cells:
         return None
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
     for c in cells:
         steps, mean, std, _ = curve_over_seeds(list(c.curves.values()))
         label = f"{METHOD_LABELS.get(c.method, c.method)} ({len(c.curves)} seed{'s' if len(c.curves) != 1 else ''})"
-        line, = ax.plot(steps, mean, lw=1.6, label=label, marker="o" if len(steps) < 12 else None, ms=3)
+        (line,) = ax.plot(steps, mean, lw=1.6, label=label, marker="o" if len(steps) < 12 else None, ms=3)
         lo = [m - s for m, s in zip(mean, std)]
         hi = [m + s for m, s in zip(mean, std)]
         ax.fill_between(steps, lo, hi, color=line.get_color(), alpha=0.18, lw=0)
@@ -323,18 +357,21 @@ def plot_reconstruction(source: tuple[Cell, int, Path], path: Path, profile: str
     image = mpimg.imread(str(picture))
     h, w = image.shape[:2]
     step = picture.stem.split("-")[-1].lstrip("0") or "0"
-    caption = [f"Fig. 8 ({profile}): {ROWS.get(cell.task, cell.task)}",
-               f"{METHOD_LABELS.get(cell.method, cell.method)}, seed {seed}, pretrain step {step}",
-               "columns: each camera | each view decoded from the fused latent",
-               "rows 'rec': filtered posterior; rows 'pred': open-loop from the prior"]
+    caption = [
+        f"Fig. 8 ({profile}): {ROWS.get(cell.task, cell.task)}",
+        f"{METHOD_LABELS.get(cell.method, cell.method)}, seed {seed}, pretrain step {step}",
+        "columns: each camera | each view decoded from the fused latent",
+        "rows 'rec': filtered posterior; rows 'pred': open-loop from the prior",
+    ]
     top = 16 * len(caption) + 8
     fig = plt.figure(figsize=(w / 100, (h + top) / 100), dpi=100)
     ax = fig.add_axes((0, 0, 1, h / (h + top)))
     ax.imshow(image, interpolation="nearest")
     ax.axis("off")
     for i, line in enumerate(caption):
-        fig.text(0.01, 1 - (16 * i + 14) / (h + top), line, fontsize=8 if i else 9,
-                 fontweight="bold" if i == 0 else "normal")
+        fig.text(
+            0.01, 1 - (16 * i + 14) / (h + top), line, fontsize=8 if i else 9, fontweight="bold" if i == 0 else "normal"
+        )
     save_figure_atomic(fig, path, dpi=100)
     plt.close(fig)
     return path
@@ -361,34 +398,54 @@ def aggregate(results_dir: Path, cells: list[Cell], profile: str) -> dict:
         source = reconstruction_source(results_dir, cells, task)
         if source is not None:
             figures[f"reconstruction_{task}"] = plot_reconstruction(
-                source, results_dir / f"reconstruction_{task}.png", profile).name
+                source, results_dir / f"reconstruction_{task}.png", profile
+            ).name
     by_name = {c.name: c for c in cells}
     summary = {
-        "profile": profile, "generated": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "profile": profile,
+        "generated": datetime.now(UTC).isoformat(timespec="seconds"),
         "paper": PAPER_CITATION,
         "statistic": "per seed: mean return over the final mvd eval episodes; per cell: mean and population "
-                     "std (ddof 0) over finished seeds",
+        "std (ddof 0) over finished seeds",
         "cells": {
             r.name: {
-                "task": r.task, "row": ROWS.get(r.task, r.task), "method": r.method, "status": r.status,
-                "seeds_planned": r.seeds_planned, "seeds_done": sorted(r.scores),
-                "mean": r.mean if r.scores else None, "std": r.std if r.scores else None,
+                "task": r.task,
+                "row": ROWS.get(r.task, r.task),
+                "method": r.method,
+                "status": r.status,
+                "seeds_planned": r.seeds_planned,
+                "seeds_done": sorted(r.scores),
+                "mean": r.mean if r.scores else None,
+                "std": r.std if r.scores else None,
                 "per_seed": {str(s): {"mean": v, "returns": r.returns.get(s, [])} for s, v in sorted(r.scores.items())},
-                "paper": (None if PAPER.get(r.task, {}).get(r.method) is None else
-                          {"mean": float(PAPER[r.task][r.method][0]), "std": float(PAPER[r.task][r.method][1])}),
-                "budget": {"pretrain_steps": by_name[r.name].pretrain_steps, "env_steps": by_name[r.name].env_steps,
-                           "collect_episodes": by_name[r.name].collect_episodes,
-                           "episode_steps": by_name[r.name].episode_steps,
-                           "eval_episodes": by_name[r.name].eval_episodes},
+                "paper": (
+                    None
+                    if PAPER.get(r.task, {}).get(r.method) is None
+                    else {"mean": float(PAPER[r.task][r.method][0]), "std": float(PAPER[r.task][r.method][1])}
+                ),
+                "budget": {
+                    "pretrain_steps": by_name[r.name].pretrain_steps,
+                    "env_steps": by_name[r.name].env_steps,
+                    "collect_episodes": by_name[r.name].collect_episodes,
+                    "episode_steps": by_name[r.name].episode_steps,
+                    "eval_episodes": by_name[r.name].eval_episodes,
+                },
                 "digest": by_name[r.name].digest,
                 "curve": dict(zip(("steps", "mean", "std", "seeds"), curve_over_seeds(list(r.curves.values())))),
-                "failed": {str(s): {k: f.get(k) for k in ("stage", "returncode", "log", "tail")}
-                           for s, f in sorted(r.failed.items())},
-            } for r in results},
+                "failed": {
+                    str(s): {k: f.get(k) for k in ("stage", "returncode", "log", "tail")}
+                    for s, f in sorted(r.failed.items())
+                },
+            }
+            for r in results
+        },
         "table": rows,
         "figures": figures,
-        "failed": [{"cell": r.name, "seed": s, "stage": f.get("stage"), "returncode": f.get("returncode"),
-                    "log": f.get("log")} for r in results for s, f in sorted(r.failed.items())],
+        "failed": [
+            {"cell": r.name, "seed": s, "stage": f.get("stage"), "returncode": f.get("returncode"), "log": f.get("log")}
+            for r in results
+            for s, f in sorted(r.failed.items())
+        ],
     }
     write_json_atomic(results_dir / "summary.json", summary)
     return summary

@@ -30,36 +30,63 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from mvd_pipeline.config import RECIPE_DIR, _read_recipe_file, load_recipe
+from mvd_pipeline.config import RECIPE_DIR, Recipe, _read_recipe_file, load_recipe
 from mvd_pipeline.errors import UserError
+from mvd_pipeline.models.methods import METHODS as METHOD_TABLE
 
 TABLE_DIR = RECIPE_DIR / "table1"
 PROFILE_DIR = TABLE_DIR / "profiles"
 
-# Table 1's columns in the paper's order, with the labels it prints.
-METHODS = ("mvdreaming", "mvdreamingv2", "dreamer", "dreamerv2", "dreaming", "dreamingv2")
-METHOD_LABELS = {"mvdreaming": "MVDreaming", "mvdreamingv2": "MVDreamingV2", "dreamer": "Dreamer",
-                 "dreamerv2": "DreamerV2", "dreaming": "Dreaming", "dreamingv2": "DreamingV2"}
-MULTI_VIEW_METHODS = ("mvdreamingv2", "mvdreaming")  # the runs Fig. 8 is drawn from, preferred first
+# Table 1's columns in the paper's order, with the labels it prints: the method table's.
+METHODS = tuple(METHOD_TABLE)
+METHOD_LABELS = {name: m.label for name, m in METHOD_TABLE.items()}
+# The runs Fig. 8 is drawn from: the multi-view methods, the default one (the recipe's) first.
+MULTI_VIEW_METHODS = tuple(
+    sorted((n for n, m in METHOD_TABLE.items() if m.multi_view), key=lambda n: n != Recipe().method)
+)
 
 # Table 1's rows (task -> the paper's row label), in the paper's order.
-ROWS = {"reacher_blind": "Reacher (multi-view)", "pendulum_dual": "Pendulum (multi-view)",
-        "lift_single": "Lift (single-view)", "lift": "Lift (multi-view)"}
+ROWS = {
+    "reacher_blind": "Reacher (multi-view)",
+    "pendulum_dual": "Pendulum (multi-view)",
+    "lift_single": "Lift (single-view)",
+    "lift": "Lift (multi-view)",
+}
 
 # The paper's Table 1 (Kinose et al. 2022), copied digit for digit: (mean, std) as printed; None = "---".
 PAPER = {
-    "reacher_blind": {"mvdreaming": ("588.6", "356.0"), "mvdreamingv2": ("936.1", "95.9"),
-                      "dreamer": ("685.0", "410.7"), "dreamerv2": ("42.2", "73.3"),
-                      "dreaming": ("841.3", "316.7"), "dreamingv2": ("860.9", "285.6")},
-    "pendulum_dual": {"mvdreaming": ("812.2", "130.4"), "mvdreamingv2": ("256.5", "304.5"),
-                      "dreamer": ("801.2", "110.4"), "dreamerv2": ("10.8", "24.5"),
-                      "dreaming": ("831.6", "126.4"), "dreamingv2": ("410.4", "413.99")},
-    "lift_single": {"mvdreaming": None, "mvdreamingv2": None,
-                    "dreamer": ("133.5", "64.28"), "dreamerv2": ("132.6", "62.4"),
-                    "dreaming": ("150.5", "78.5"), "dreamingv2": ("330.9", "113.6")},
-    "lift": {"mvdreaming": ("110.1", "44.6"), "mvdreamingv2": ("345.0", "133.6"),
-             "dreamer": ("102.9", "82.8"), "dreamerv2": ("120.8", "51.58"),
-             "dreaming": ("177.0", "80.9"), "dreamingv2": ("254.7", "104.2")},
+    "reacher_blind": {
+        "mvdreaming": ("588.6", "356.0"),
+        "mvdreamingv2": ("936.1", "95.9"),
+        "dreamer": ("685.0", "410.7"),
+        "dreamerv2": ("42.2", "73.3"),
+        "dreaming": ("841.3", "316.7"),
+        "dreamingv2": ("860.9", "285.6"),
+    },
+    "pendulum_dual": {
+        "mvdreaming": ("812.2", "130.4"),
+        "mvdreamingv2": ("256.5", "304.5"),
+        "dreamer": ("801.2", "110.4"),
+        "dreamerv2": ("10.8", "24.5"),
+        "dreaming": ("831.6", "126.4"),
+        "dreamingv2": ("410.4", "413.99"),
+    },
+    "lift_single": {
+        "mvdreaming": None,
+        "mvdreamingv2": None,
+        "dreamer": ("133.5", "64.28"),
+        "dreamerv2": ("132.6", "62.4"),
+        "dreaming": ("150.5", "78.5"),
+        "dreamingv2": ("330.9", "113.6"),
+    },
+    "lift": {
+        "mvdreaming": ("110.1", "44.6"),
+        "mvdreamingv2": ("345.0", "133.6"),
+        "dreamer": ("102.9", "82.8"),
+        "dreamerv2": ("120.8", "51.58"),
+        "dreaming": ("177.0", "80.9"),
+        "dreamingv2": ("254.7", "104.2"),
+    },
 }
 
 REPRODUCE_DEFAULTS = {"task": "", "seeds": 3, "collect_episodes": 5, "episode_steps": 0, "eval_episodes": 10}
@@ -171,7 +198,7 @@ def resolve_cell(name: str, profile: str) -> Cell:
         if not isinstance(value, kind) or isinstance(value, bool):
             raise UserError(f"reproduce.{key} = {value!r} in the chain of {path} should be of type {kind.__name__}")
     if not repro["task"]:
-        raise UserError(f"cell {path} names no task: add [reproduce] task = \"...\"")
+        raise UserError(f'cell {path} names no task: add [reproduce] task = "..."')
     from mvd_pipeline.envs import get_task_spec
 
     get_task_spec(repro["task"])  # an unknown task is a one-line error
@@ -181,17 +208,30 @@ def resolve_cell(name: str, profile: str) -> Cell:
     if repro["episode_steps"] < 0:
         raise UserError(f"reproduce.episode_steps must be >= 0 (cell {name}, profile {profile})")
 
-    text = dump_toml(merged, header=f"Table 1 cell {name}, profile {profile}: the stage recipe, resolved from\n"
-                                    f"recipes/table1/{name}.toml (and what it extends) + profiles/{profile}.toml.")
+    text = dump_toml(
+        merged,
+        header=f"Table 1 cell {name}, profile {profile}: the stage recipe, resolved from\n"
+        f"recipes/table1/{name}.toml (and what it extends) + profiles/{profile}.toml.",
+    )
     recipe = _check_stage_recipe(text, name, profile)
     # What the files state (not the dataclass defaults): a new config field in the code does not make
     # finished runs stale; a changed value in a cell, table1/base, base or the profile does.
-    digest = hashlib.sha256(json.dumps({"recipe": merged, "reproduce": repro},
-                                       sort_keys=True).encode()).hexdigest()[:16]
-    return Cell(name=name, task=repro["task"], method=recipe.method, seeds=repro["seeds"],
-                collect_episodes=repro["collect_episodes"], episode_steps=repro["episode_steps"],
-                eval_episodes=repro["eval_episodes"], pretrain_steps=recipe.train.steps,
-                env_steps=recipe.finetune.env_steps, recipe_toml=text, digest=digest)
+    digest = hashlib.sha256(json.dumps({"recipe": merged, "reproduce": repro}, sort_keys=True).encode()).hexdigest()[
+        :16
+    ]
+    return Cell(
+        name=name,
+        task=repro["task"],
+        method=recipe.method,
+        seeds=repro["seeds"],
+        collect_episodes=repro["collect_episodes"],
+        episode_steps=repro["episode_steps"],
+        eval_episodes=repro["eval_episodes"],
+        pretrain_steps=recipe.train.steps,
+        env_steps=recipe.finetune.env_steps,
+        recipe_toml=text,
+        digest=digest,
+    )
 
 
 def _check_stage_recipe(text: str, name: str, profile: str):

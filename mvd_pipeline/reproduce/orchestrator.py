@@ -36,7 +36,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, SpinnerColumn
 
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.reproduce.cells import Cell
-from mvd_pipeline.reproduce.layout import (RunPaths, read_json, write_json_atomic, write_text_atomic)
+from mvd_pipeline.reproduce.layout import STAGES, RunPaths, read_json, write_json_atomic, write_text_atomic
 
 console = Console(stderr=True)
 LOG_TAIL_LINES = 40
@@ -45,16 +45,16 @@ LOG_TAIL_LINES = 40
 StageRunner = Callable[[str, list[str], Path, dict, threading.Event, RunPaths], int]
 
 
-def subprocess_runner(stage: str, argv: list[str], log: Path, env: dict, stop: threading.Event,
-                      paths: RunPaths) -> int:
+def subprocess_runner(stage: str, argv: list[str], log: Path, env: dict, stop: threading.Event, paths: RunPaths) -> int:
     """`python -m mvd_pipeline.cli ARGV` (through the launcher) with output to `log`; one SIGINT on stop."""
     log.parent.mkdir(parents=True, exist_ok=True)
     command = [sys.executable, "-m", "mvd_pipeline.reproduce.launch", str(os.getpid()), *argv]
     with open(log, "ab") as out:
         out.write(f"\n$ mvd {' '.join(argv)}\n".encode())
         out.flush()
-        child = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                 env=env, start_new_session=True)  # Ctrl-C reaches us; we forward it once
+        child = subprocess.Popen(
+            command, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env, start_new_session=True
+        )  # Ctrl-C reaches us; we forward it once
         signalled_at = None
         while True:
             try:
@@ -112,16 +112,74 @@ class Orchestrator:
         steps = ["--episode-steps", str(cell.episode_steps)] if cell.episode_steps else []
         recipe = str(paths.recipe)
         return [
-            ("collect", ["collect", cell.task, "--episodes", str(cell.collect_episodes), *steps,
-                         "--root", str(paths.data_root), "--repo-id", paths.repo_id,
-                         "--seed", str(100_000 * seed), "--quiet"]),
-            ("pretrain", ["pretrain", "--dataset", str(paths.dataset), "--recipe", recipe, "--out", str(paths.pretrain),
-                          "--seed", str(seed), "--resume", "--quiet"]),
-            ("finetune", ["finetune", "--task", cell.task, "--from", str(paths.pretrain), "--dataset", str(paths.dataset),
-                          "--recipe", recipe, "--out", str(paths.finetune), "--seed", str(seed), *steps,
-                          "--resume", "--quiet"]),
-            ("eval", ["eval", str(paths.finetune), "--task", cell.task, "--episodes", str(cell.eval_episodes), *steps,
-                      "--json", str(paths.eval_json)]),
+            (
+                "collect",
+                [
+                    "collect",
+                    cell.task,
+                    "--episodes",
+                    str(cell.collect_episodes),
+                    *steps,
+                    "--root",
+                    str(paths.data_root),
+                    "--repo-id",
+                    paths.repo_id,
+                    "--seed",
+                    str(100_000 * seed),
+                    "--quiet",
+                ],
+            ),
+            (
+                "pretrain",
+                [
+                    "pretrain",
+                    "--dataset",
+                    str(paths.dataset),
+                    "--recipe",
+                    recipe,
+                    "--out",
+                    str(paths.pretrain),
+                    "--seed",
+                    str(seed),
+                    "--resume",
+                    "--quiet",
+                ],
+            ),
+            (
+                "finetune",
+                [
+                    "finetune",
+                    "--task",
+                    cell.task,
+                    "--from",
+                    str(paths.pretrain),
+                    "--dataset",
+                    str(paths.dataset),
+                    "--recipe",
+                    recipe,
+                    "--out",
+                    str(paths.finetune),
+                    "--seed",
+                    str(seed),
+                    *steps,
+                    "--resume",
+                    "--quiet",
+                ],
+            ),
+            (
+                "eval",
+                [
+                    "eval",
+                    str(paths.finetune),
+                    "--task",
+                    cell.task,
+                    "--episodes",
+                    str(cell.eval_episodes),
+                    *steps,
+                    "--json",
+                    str(paths.eval_json),
+                ],
+            ),
         ]
 
     def _prepare(self, cell: Cell, seed: int, paths: RunPaths) -> None:
@@ -131,15 +189,19 @@ class Orchestrator:
             target = paths.root.with_name(f"{paths.root.name}.stale-{old}")
             if target.exists():
                 target = target.with_name(f"{target.name}-{int(time.time())}")
-            console.print(f"[yellow]{cell.name} seed {seed}: its recipe changed since the run started; the old run "
-                          f"moves to {target} and a fresh one starts")
+            console.print(
+                f"[yellow]{cell.name} seed {seed}: its recipe changed since the run started; the old run "
+                f"moves to {target} and a fresh one starts"
+            )
             paths.root.rename(target)
         paths.root.mkdir(parents=True, exist_ok=True)
         if paths.failed.exists():
             paths.failed.unlink()
         write_text_atomic(paths.recipe, cell.recipe_toml)
-        write_json_atomic(paths.meta, {"cell": cell.name, "task": cell.task, "method": cell.method, "seed": seed,
-                                       "digest": cell.digest})
+        write_json_atomic(
+            paths.meta,
+            {"cell": cell.name, "task": cell.task, "method": cell.method, "seed": seed, "digest": cell.digest},
+        )
 
     def run_one(self, cell: Cell, seed: int, report: Callable[[str, int | None, int | None], None]) -> RunOutcome:
         paths = RunPaths(self.results, cell.name, seed)
@@ -149,8 +211,12 @@ class Orchestrator:
             return RunOutcome(cell.name, seed, "interrupted")
         self._prepare(cell, seed, paths)
         env = self._child_env()
-        totals = {"collect": cell.collect_episodes, "pretrain": cell.pretrain_steps, "finetune": cell.env_steps,
-                  "eval": None}
+        totals = {
+            "collect": cell.collect_episodes,
+            "pretrain": cell.pretrain_steps,
+            "finetune": cell.env_steps,
+            "eval": None,
+        }
         for stage, argv in self.stage_commands(cell, seed, paths):
             if self.stop.is_set():
                 return RunOutcome(cell.name, seed, "interrupted", stage)
@@ -178,20 +244,41 @@ class Orchestrator:
                 if self.stop.is_set() or code in (130, -signal.SIGINT):
                     return RunOutcome(cell.name, seed, "interrupted", stage)
                 tail = _tail(paths.log(stage), LOG_TAIL_LINES)
-                write_json_atomic(paths.failed, {"cell": cell.name, "seed": seed, "stage": stage, "returncode": code,
-                                                 "command": "mvd " + " ".join(argv), "log": str(paths.log(stage)),
-                                                 "tail": tail, "time": time.time()})
+                write_json_atomic(
+                    paths.failed,
+                    {
+                        "cell": cell.name,
+                        "seed": seed,
+                        "stage": stage,
+                        "returncode": code,
+                        "command": "mvd " + " ".join(argv),
+                        "log": str(paths.log(stage)),
+                        "tail": tail,
+                        "time": time.time(),
+                    },
+                )
                 last = next((line for line in reversed(tail.splitlines()) if line.strip()), "")
                 return RunOutcome(cell.name, seed, "failed", stage, last)
-            write_json_atomic(marker, {"seconds": round(time.monotonic() - start, 1), "command": "mvd " + " ".join(argv)})
+            write_json_atomic(
+                marker, {"seconds": round(time.monotonic() - start, 1), "command": "mvd " + " ".join(argv)}
+            )
         summary = read_json(paths.eval_json)
         first = summary["results"][0]
-        write_json_atomic(paths.done, {
-            "cell": cell.name, "task": cell.task, "method": cell.method, "seed": seed, "digest": cell.digest,
-            "mean": float(first["mean"]), "std": float(first["std"]), "returns": first.get("returns", []),
-            "stage_seconds": {s: (read_json(paths.stage_marker(s)) or {}).get("seconds") for s in
-                              ("collect", "pretrain", "finetune", "eval")},
-            "finished": time.time()})
+        write_json_atomic(
+            paths.done,
+            {
+                "cell": cell.name,
+                "task": cell.task,
+                "method": cell.method,
+                "seed": seed,
+                "digest": cell.digest,
+                "mean": float(first["mean"]),
+                "std": float(first["std"]),
+                "returns": first.get("returns", []),
+                "stage_seconds": {s: (read_json(paths.stage_marker(s)) or {}).get("seconds") for s in STAGES},
+                "finished": time.time(),
+            },
+        )
         return RunOutcome(cell.name, seed, "done", None, f"return {float(first['mean']):.1f}")
 
     # ------------------------------------------------------------------ all runs
@@ -201,8 +288,10 @@ class Orchestrator:
         try:
             fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            raise UserError(f"another reproduction is running on {self.results} (it holds {self.results / '.lock'}); "
-                            "wait for it or stop it first") from None
+            raise UserError(
+                f"another reproduction is running on {self.results} (it holds {self.results / '.lock'}); "
+                "wait for it or stop it first"
+            ) from None
         try:
             return self._run_all()
         finally:
@@ -215,8 +304,14 @@ class Orchestrator:
         outcomes = [RunOutcome(c.name, s, "skipped") for c, s in done_before]
         if done_before:
             console.print(f"{len(done_before)} of {len(plan)} runs already finished: skipped")
-        columns = (SpinnerColumn(), TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-                   TextColumn("{task.fields[info]}"), TimeElapsedColumn())
+        columns = (
+            SpinnerColumn(),
+            TextColumn("[bold]{task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("{task.fields[info]}"),
+            TimeElapsedColumn(),
+        )
         with Progress(*columns, console=console, disable=not self.progress, refresh_per_second=2) as bar:
             overall = bar.add_task("runs", total=len(plan), completed=len(done_before), info="")
             failed = 0
@@ -248,9 +343,18 @@ class Orchestrator:
                 try:
                     return self.run_one(cell, seed, report)
                 except Exception as e:  # an orchestrator bug in one run must not stop the others
-                    write_json_atomic(paths.failed, {"cell": cell.name, "seed": seed, "stage": "orchestrator",
-                                                     "returncode": -3, "log": None,
-                                                     "tail": f"{type(e).__name__}: {e}", "time": time.time()})
+                    write_json_atomic(
+                        paths.failed,
+                        {
+                            "cell": cell.name,
+                            "seed": seed,
+                            "stage": "orchestrator",
+                            "returncode": -3,
+                            "log": None,
+                            "tail": f"{type(e).__name__}: {e}",
+                            "time": time.time(),
+                        },
+                    )
                     return RunOutcome(cell.name, seed, "failed", "orchestrator", f"{type(e).__name__}: {e}")
                 finally:
                     stop_watch.set()
@@ -274,15 +378,20 @@ class Orchestrator:
                         elif outcome.status == "failed":
                             failed += 1
                             bar.advance(overall)
-                            console.print(f"[red]failed[/] {outcome.cell} seed {outcome.seed} in {outcome.stage}: "
-                                          f"{outcome.message}  (log: {RunPaths(self.results, outcome.cell, outcome.seed).log(outcome.stage or 'eval')})")
+                            log = RunPaths(self.results, outcome.cell, outcome.seed).log(outcome.stage or "eval")
+                            console.print(
+                                f"[red]failed[/] {outcome.cell} seed {outcome.seed} in {outcome.stage}: "
+                                f"{outcome.message}  (log: {log})"
+                            )
                         bar.update(overall, info=f"{failed} failed" if failed else "")
                         if self.on_finished is not None:
                             self.on_finished(outcome)
             except KeyboardInterrupt:
                 self.stop.set()
-                console.print("[yellow]interrupted: stopping the running stages (they checkpoint); start the same "
-                              "command again to continue")
+                console.print(
+                    "[yellow]interrupted: stopping the running stages (they checkpoint); start the same "
+                    "command again to continue"
+                )
                 for future in pending:
                     future.cancel()
                 for future in pending:

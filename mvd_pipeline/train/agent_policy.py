@@ -15,16 +15,26 @@ from mvd_pipeline.envs.base import StepResult
 
 
 class AgentPolicy:
-    def __init__(self, agent, views: list[str], deterministic: bool = False, present: list[str] | None = None,
-                 exploration_noise: float = 0.0, record_reconstructions: bool = False,
-                 record_features: bool = False):
+    def __init__(
+        self,
+        agent,
+        views: list[str],
+        deterministic: bool = False,
+        present: list[str] | None = None,
+        exploration_noise: float = 0.0,
+        record_reconstructions: bool = False,
+        record_features: bool = False,
+    ):
         self.agent = agent
         self.views = list(views)
         self.deterministic = deterministic
         self.exploration_noise = exploration_noise
         present = self.views if present is None else present
-        self.view_mask = None if set(present) == set(self.views) else torch.tensor(
-            [[v in present for v in self.views]], dtype=torch.bool)
+        self.view_mask = (
+            None
+            if set(present) == set(self.views)
+            else torch.tensor([[v in present for v in self.views]], dtype=torch.bool)
+        )
         self.record_reconstructions = record_reconstructions
         self.reconstructions: list[np.ndarray] = []  # (V, H, W, 3) uint8 per step, when recording
         # Opt-in: the filtered features (h, z) of every step of the current episode, (F,) float32 each

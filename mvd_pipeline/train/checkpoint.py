@@ -75,8 +75,7 @@ def save_checkpoint(run_dir: Path, step: int, learner, extra: dict, keep: int = 
     tmp.mkdir()
     model = {k: v.detach().cpu().contiguous() for k, v in learner.agent.state_dict().items()}
     training: dict[str, torch.Tensor] = {"rng/torch": torch.get_rng_state()}
-    optimizers = {name: _split_optimizer(name, opt.state_dict(), training)
-                  for name, opt in learner.optimizers.items()}
+    optimizers = {name: _split_optimizer(name, opt.state_dict(), training) for name, opt in learner.optimizers.items()}
     save_file(model, tmp / "model.safetensors")
     save_file(training, tmp / "training.safetensors")
     state = {"format": FORMAT, "step": step, "agent": learner.agent.describe(), "optimizers": optimizers, **extra}
@@ -93,8 +92,9 @@ def list_checkpoints(run_dir: Path) -> list[Path]:
     root = Path(run_dir) / "checkpoints"
     if not root.is_dir():
         return []
-    return sorted(p for p in root.iterdir() if p.is_dir() and p.name.startswith(_PREFIX)
-                  and (p / "state.json").is_file())
+    return sorted(
+        p for p in root.iterdir() if p.is_dir() and p.name.startswith(_PREFIX) and (p / "state.json").is_file()
+    )
 
 
 def latest_checkpoint(run_dir: Path) -> Path | None:
@@ -106,8 +106,10 @@ def resume_point(run_dir: Path, resume: bool) -> Path | None:
     """The checkpoint a run continues from: never overwrite a run unless --resume says so."""
     previous = latest_checkpoint(run_dir)
     if previous is not None and not resume:
-        raise UserError(f"{run_dir} already holds a run (newest checkpoint {previous.name}); pass --resume to "
-                        "continue it or choose another --out")
+        raise UserError(
+            f"{run_dir} already holds a run (newest checkpoint {previous.name}); pass --resume to "
+            "continue it or choose another --out"
+        )
     return previous
 
 
@@ -119,8 +121,11 @@ def run_folder_lock(run_dir: Path):
         yield
         return
     run_dir = Path(run_dir)  # the lock sits beside the folder (as a dataset's), so bad input creates no folder
-    handle = hold_exclusive(run_dir.parent / f".{run_dir.name}.mvd-lock", f"run folder {run_dir} is in use by another mvd process",
-                            "wait for it to finish or choose another --out")
+    handle = hold_exclusive(
+        run_dir.parent / f".{run_dir.name}.mvd-lock",
+        f"run folder {run_dir} is in use by another mvd process",
+        "wait for it to finish or choose another --out",
+    )
     try:
         yield
     finally:
@@ -134,8 +139,10 @@ def stored_recipe(run_dir: Path) -> dict | None:
         return None
     state = load_checkpoint(newest).state
     if "recipe" not in state:
-        raise UserError(f"{newest} stores no recipe, so --resume cannot tell what the run was started with; "
-                        "start a new run with another --out")
+        raise UserError(
+            f"{newest} stores no recipe, so --resume cannot tell what the run was started with; "
+            "start a new run with another --out"
+        )
     return state["recipe"]
 
 
@@ -146,8 +153,10 @@ def resolve_checkpoint(path: Path | str) -> Path:
         return path
     newest = latest_checkpoint(path)
     if newest is None:
-        raise UserError(f"{path} is not an mvd checkpoint or run (no checkpoints/step-*/state.json); "
-                        "pass a run folder written by `mvd pretrain` or `mvd finetune`")
+        raise UserError(
+            f"{path} is not an mvd checkpoint or run (no checkpoints/step-*/state.json); "
+            "pass a run folder written by `mvd pretrain` or `mvd finetune`"
+        )
     return newest
 
 
@@ -173,8 +182,10 @@ def check_resumable(agent, checkpoint: Checkpoint, run: Path) -> None:
     keys = ("method", "num_views", "action_dim", "image_size")
     shapes = {k: tuple(v.shape) for k, v in agent.state_dict().items()}
     if any(theirs[k] != mine[k] for k in keys) or shapes != {k: tuple(v.shape) for k, v in checkpoint.model.items()}:
-        raise UserError(f"cannot resume {run}: the recipe or dataset gives another model shape than its checkpoint; "
-                        "resume with the same --recipe, --set values and dataset views")
+        raise UserError(
+            f"cannot resume {run}: the recipe or dataset gives another model shape than its checkpoint; "
+            "resume with the same --recipe, --set values and dataset views"
+        )
 
 
 def restore_learner(learner, checkpoint: Checkpoint) -> None:
@@ -199,7 +210,8 @@ def agent_from_checkpoint(checkpoint: Checkpoint, device: str = "cpu"):
 
     description = checkpoint.agent_description
     config = dataclasses.replace(agent_config_from_dict(description["config"]), device=str(device))
-    agent = build_agent(description["method"], description["num_views"], description["action_dim"],
-                        description["image_size"], config)
+    agent = build_agent(
+        description["method"], description["num_views"], description["action_dim"], description["image_size"], config
+    )
     agent.load_state_dict(checkpoint.model)
     return agent

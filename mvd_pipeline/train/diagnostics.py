@@ -48,7 +48,7 @@ def cross_view_retrieval(agent, batch: dict, source: int = 0, target: int = 1) -
     feat_src, _ = _filter(agent, images, action, is_first, src_mask)
     if wm.contrastive_head is not None and not wm.stacked:
         with agent.autocast():
-            x = wm.encoder_input(images[:, :, target:target + 1], None)
+            x = wm.encoder_input(images[:, :, target : target + 1], None)
             cand = wm.contrastive_head.embed_proj(wm.encoder(x)).float().reshape(b * t, -1)
             query = wm.contrastive_head.state_proj(feat_src).float().reshape(b * t, -1)
     else:
@@ -90,18 +90,24 @@ def _label(tile: np.ndarray, text: str) -> np.ndarray:
 
 
 @torch.no_grad()
-def reconstruction_figure(agent, batch: dict, path: Path, views: list[str], frames: int = 6,
-                          context: int = 5, sequence: int = 0) -> Path:
+def reconstruction_figure(
+    agent, batch: dict, path: Path, views: list[str], frames: int = 6, context: int = 5, sequence: int = 0
+) -> Path:
     """Write the Fig. 8-style PNG for one sequence of `batch`; returns its path."""
     import cv2
 
     agent.eval()
-    images = batch["images"][sequence:sequence + 1]
-    one = {k: v[sequence:sequence + 1] for k, v in batch.items() if torch.is_tensor(v)}
+    images = batch["images"][sequence : sequence + 1]
+    one = {k: v[sequence : sequence + 1] for k, v in batch.items() if torch.is_tensor(v)}
     t = images.shape[1]
     context = min(context, t - 1)
-    feat, _ = _filter(agent, images.to(agent.device), one["action"].to(agent.device).float(),
-                      one["is_first"].to(agent.device).bool(), None)
+    feat, _ = _filter(
+        agent,
+        images.to(agent.device),
+        one["action"].to(agent.device).float(),
+        one["is_first"].to(agent.device).bool(),
+        None,
+    )
     recon = agent.world_model.decode(feat)[0]  # (T, V, 3, H, W)
     model = agent.open_loop_prediction(one, context=context)["model"][0]
     truth = _to_uint8(images[0].float() / 255.0)  # (T, V, H, W, 3)

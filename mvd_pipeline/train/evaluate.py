@@ -54,9 +54,11 @@ def check_task_views(task: str, views: list[str]) -> None:
     spec = get_task_spec(task)
     missing = [v for v in views if v not in spec.views]
     if missing:
-        raise UserError(f"task {task!r} has no camera {missing[0]!r} that the checkpoint was trained on "
-                        f"(model views: {', '.join(views)}; task views: {', '.join(spec.views)}); "
-                        "evaluate on the task the model was trained for")
+        raise UserError(
+            f"task {task!r} has no camera {missing[0]!r} that the checkpoint was trained on "
+            f"(model views: {', '.join(views)}; task views: {', '.join(spec.views)}); "
+            "evaluate on the task the model was trained for"
+        )
 
 
 def write_json_atomic(path: Path, data) -> Path:
@@ -98,9 +100,18 @@ def _video_frames(episode, views: list[str], present: list[str], reconstructions
     return frames
 
 
-def evaluate_agent(agent, task: str, views: list[str], episodes: int, present: list[str] | None = None,
-                   seed: int = EVAL_SEED, episode_steps: int | None = None, video: Path | None = None,
-                   action_repeat: int | None = None, probe_data: list | None = None) -> tuple[list[float], str | None]:
+def evaluate_agent(
+    agent,
+    task: str,
+    views: list[str],
+    episodes: int,
+    present: list[str] | None = None,
+    seed: int = EVAL_SEED,
+    episode_steps: int | None = None,
+    video: Path | None = None,
+    action_repeat: int | None = None,
+    probe_data: list | None = None,
+) -> tuple[list[float], str | None]:
     """Deterministic-actor returns over `episodes`; optionally a video of the first episode.
 
     probe_data: a list that gets (features (L, F), true states (L, S)) of every episode appended (the
@@ -109,8 +120,14 @@ def evaluate_agent(agent, task: str, views: list[str], episodes: int, present: l
     present = list(views) if present is None else present
     env = make_env(task, views=views, seed=seed, episode_steps=episode_steps, action_repeat=action_repeat)
     try:
-        policy = AgentPolicy(agent, views, deterministic=True, present=present,
-                             record_reconstructions=video is not None, record_features=probe_data is not None)
+        policy = AgentPolicy(
+            agent,
+            views,
+            deterministic=True,
+            present=present,
+            record_reconstructions=video is not None,
+            record_features=probe_data is not None,
+        )
         returns, video_path = [], None
         for i in range(episodes):
             episode = play_episode(env, policy, seed=seed + i)
@@ -119,17 +136,26 @@ def evaluate_agent(agent, task: str, views: list[str], episodes: int, present: l
                 probe_data.append((np.stack(policy.features), np.asarray(episode.state, np.float32)))
             if i == 0 and video is not None:
                 fps = int(round(get_task_spec(task).fps(env.action_repeat)))
-                video_path = str(write_video(Path(video), _video_frames(episode, views, present,
-                                                                         policy.reconstructions), fps))
+                video_path = str(
+                    write_video(Path(video), _video_frames(episode, views, present, policy.reconstructions), fps)
+                )
                 policy.record_reconstructions = False
         return returns, video_path
     finally:
         env.close()
 
 
-def evaluate(run: Path, task: str, episodes: int = 10, present: list[str] | None = None,
-             video: Path | None = None, seed: int = EVAL_SEED, episode_steps: int | None = None,
-             device: str = "cpu", probe: bool = True) -> EvalResult:
+def evaluate(
+    run: Path,
+    task: str,
+    episodes: int = 10,
+    present: list[str] | None = None,
+    video: Path | None = None,
+    seed: int = EVAL_SEED,
+    episode_steps: int | None = None,
+    device: str = "cpu",
+    probe: bool = True,
+) -> EvalResult:
     """probe: also fit a linear probe of the true state across the evaluation episodes
     (`probe_state`); needs 2+ episodes, else skipped with a note."""
     if episodes < 1:
@@ -140,19 +166,31 @@ def evaluate(run: Path, task: str, episodes: int = 10, present: list[str] | None
     if present is not None:
         unknown = [v for v in present if v not in views]
         if unknown or not present:
-            raise UserError(f"--views {','.join(present) or '(none)'}: the model's cameras are {', '.join(views)}; "
-                            "name at least one of them")
+            raise UserError(
+                f"--views {','.join(present) or '(none)'}: the model's cameras are {', '.join(views)}; "
+                "name at least one of them"
+            )
     agent = agent_from_checkpoint(checkpoint, device)
     agent.eval()
     action_repeat = checkpoint.state.get("env", {}).get("action_repeat")
     probe_data: list | None = [] if probe else None
-    returns, video_path = evaluate_agent(agent, task, views, episodes, present, seed, episode_steps, video,
-                                         action_repeat, probe_data=probe_data)
+    returns, video_path = evaluate_agent(
+        agent, task, views, episodes, present, seed, episode_steps, video, action_repeat, probe_data=probe_data
+    )
     probe_r2, probe_note = probe_state(task, probe_data) if probe else (None, "off (--no-probe)")
-    return EvalResult(task=task, checkpoint=str(checkpoint.path), step=checkpoint.step,
-                      method=checkpoint.agent_description["method"], views=views,
-                      present=list(present or views), returns=returns, video=video_path,
-                      probe_r2=probe_r2, probe_note=probe_note, action_repeat=action_repeat)
+    return EvalResult(
+        task=task,
+        checkpoint=str(checkpoint.path),
+        step=checkpoint.step,
+        method=checkpoint.agent_description["method"],
+        views=views,
+        present=list(present or views),
+        returns=returns,
+        video=video_path,
+        probe_r2=probe_r2,
+        probe_note=probe_note,
+        action_repeat=action_repeat,
+    )
 
 
 def probe_state(task: str, data: list) -> tuple[dict[str, float | None] | None, str]:
@@ -161,19 +199,30 @@ def probe_state(task: str, data: list) -> tuple[dict[str, float | None] | None, 
     from mvd_pipeline.train.probe import MIN_EPISODES, cross_validated_r2, mean_r2, task_state_groups
 
     if len(data) < MIN_EPISODES:
-        return None, (f"skipped: the probe needs at least {MIN_EPISODES} evaluation episodes (fit on some, "
-                      f"score on others), not {len(data)}")
+        return None, (
+            f"skipped: the probe needs at least {MIN_EPISODES} evaluation episodes (fit on some, "
+            f"score on others), not {len(data)}"
+        )
     groups = task_state_groups(task, data[0][1].shape[1])
     folds = min(len(data), 5)
     r2 = cross_validated_r2([f for f, _ in data], [s for _, s in data], groups, folds=folds)
     r2["mean"] = mean_r2(r2)
-    note = (f"ridge from the policy's filtered (h, z) to the state, {folds}-fold cross-validation over "
-            f"{len(data)} episodes (each scored by a fit on the others); R^2 = 1 - SSE/SST per group")
+    note = (
+        f"ridge from the policy's filtered (h, z) to the state, {folds}-fold cross-validation over "
+        f"{len(data)} episodes (each scored by a fit on the others); R^2 = 1 - SSE/SST per group"
+    )
     return {k: (float(v) if np.isfinite(v) else None) for k, v in r2.items()}, note
 
 
-def baseline_returns(task: str, policy: str, episodes: int, seed: int = EVAL_SEED, episode_steps: int | None = None,
-                     action_repeat: int | None = None, views: list[str] | None = None) -> list[float]:
+def baseline_returns(
+    task: str,
+    policy: str,
+    episodes: int,
+    seed: int = EVAL_SEED,
+    episode_steps: int | None = None,
+    action_repeat: int | None = None,
+    views: list[str] | None = None,
+) -> list[float]:
     """Returns of a reference policy (`random`, `expert`) on the same seeds and episode settings as an
     evaluated agent: the numbers every claim of learning stands beside."""
     from mvd_pipeline.policies import POLICIES, make_policy

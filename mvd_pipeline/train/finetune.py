@@ -35,9 +35,16 @@ from mvd_pipeline.policies import RandomPolicy
 from mvd_pipeline.progress import StepProgress, console
 from mvd_pipeline.rollout import play_episode
 from mvd_pipeline.train.agent_policy import AgentPolicy
-from mvd_pipeline.train.checkpoint import (agent_from_checkpoint, check_resumable, latest_checkpoint, load_checkpoint,
-                                           restore_learner, resume_point, run_folder_lock,
-                                           save_checkpoint)
+from mvd_pipeline.train.checkpoint import (
+    agent_from_checkpoint,
+    check_resumable,
+    latest_checkpoint,
+    load_checkpoint,
+    restore_learner,
+    resume_point,
+    run_folder_lock,
+    save_checkpoint,
+)
 from mvd_pipeline.train.evaluate import check_task_views, evaluate_agent
 from mvd_pipeline.train.metrics_log import MetricsLog
 from mvd_pipeline.train.pretrain import _check_finite, _progress_info, checkpoint_due, resolve_device
@@ -54,8 +61,9 @@ class FinetuneResult:
     interrupted: bool = False
 
 
-def _start(task: str, out: Path, recipe: Recipe, from_run: Path | None, from_scratch: bool, resume: bool,
-           device: torch.device):
+def _start(
+    task: str, out: Path, recipe: Recipe, from_run: Path | None, from_scratch: bool, resume: bool, device: torch.device
+):
     """(learner, views, counters, kind) from a resumed finetune run, a pretrained run, or scratch."""
     from mvd_pipeline.models import Learner, build_agent
 
@@ -72,18 +80,30 @@ def _start(task: str, out: Path, recipe: Recipe, from_run: Path | None, from_scr
         raise UserError("say where the model comes from: --from runs/NAME (a pretrained run) or --from-scratch")
     if source is None:
         views = list(get_task_spec(task).default_views)
-        agent = build_agent(recipe.method, len(views), get_task_spec(task).action_dim, 64,
-                            dataclasses.replace(recipe.agent, device=str(device)))
+        agent = build_agent(
+            recipe.method,
+            len(views),
+            get_task_spec(task).action_dim,
+            64,
+            dataclasses.replace(recipe.agent, device=str(device)),
+        )
         return Learner(agent), views, {"env_steps": 0, "episodes": 0, "updates": 0}
     views = list(source.state["dataset"]["views"])
     check_task_views(task, views)
     if source.agent_description["action_dim"] != get_task_spec(task).action_dim:
-        raise UserError(f"the checkpoint acts in {source.agent_description['action_dim']} dimensions but task "
-                        f"{task!r} has {get_task_spec(task).action_dim}; finetune on the task it was trained for")
+        raise UserError(
+            f"the checkpoint acts in {source.agent_description['action_dim']} dimensions but task "
+            f"{task!r} has {get_task_spec(task).action_dim}; finetune on the task it was trained for"
+        )
     if previous is not None:  # a resumed run: the model its (stored, or --override) recipe describes
         described = source.agent_description
-        agent = build_agent(described["method"], described["num_views"], described["action_dim"],
-                            described["image_size"], dataclasses.replace(recipe.agent, device=str(device)))
+        agent = build_agent(
+            described["method"],
+            described["num_views"],
+            described["action_dim"],
+            described["image_size"],
+            dataclasses.replace(recipe.agent, device=str(device)),
+        )
         check_resumable(agent, source, out)
     else:
         agent = agent_from_checkpoint(source, device)
@@ -93,15 +113,31 @@ def _start(task: str, out: Path, recipe: Recipe, from_run: Path | None, from_scr
     return learner, views, dict(counters)
 
 
-def finetune(task: str, out: Path, recipe: Recipe, dataset: Path, from_run: Path | None = None,
-             from_scratch: bool = False, resume: bool = False, show_progress: bool = True) -> FinetuneResult:
+def finetune(
+    task: str,
+    out: Path,
+    recipe: Recipe,
+    dataset: Path,
+    from_run: Path | None = None,
+    from_scratch: bool = False,
+    resume: bool = False,
+    show_progress: bool = True,
+) -> FinetuneResult:
     """Act in `task`, append episodes to `dataset`, train; into the run folder `out` (held locked)."""
     with run_folder_lock(Path(out)):
         return _finetune(task, Path(out), recipe, dataset, from_run, from_scratch, resume, show_progress)
 
 
-def _finetune(task: str, out: Path, recipe: Recipe, dataset: Path, from_run: Path | None, from_scratch: bool,
-              resume: bool, show_progress: bool) -> FinetuneResult:
+def _finetune(
+    task: str,
+    out: Path,
+    recipe: Recipe,
+    dataset: Path,
+    from_run: Path | None,
+    from_scratch: bool,
+    resume: bool,
+    show_progress: bool,
+) -> FinetuneResult:
     from mvd_pipeline.data.cache import EpisodeCache
     from mvd_pipeline.data.sampler import SequenceSampler
 
@@ -154,22 +190,41 @@ def _finetune(task: str, out: Path, recipe: Recipe, dataset: Path, from_run: Pat
         cache = EpisodeCache.load_or_build(dataset, views=views, image_size=agent.image_size, progress=show_progress)
         if cache.action_dim != agent.action_dim:
             raise UserError(f"dataset {dataset} has {cache.action_dim}-dim actions, the model {agent.action_dim}")
-        sampler = SequenceSampler(cache, train.batch_size, train.seq_len, seed=train.seed + counters["env_steps"],
-                                  device=device, prefetch=0)
+        sampler = SequenceSampler(
+            cache, train.batch_size, train.seq_len, seed=train.seed + counters["env_steps"], device=device, prefetch=0
+        )
         policy = AgentPolicy(agent, views, deterministic=False, exploration_noise=ft.exploration_noise)
-        extra = {"recipe": recipe.to_dict(), "kind": "finetune", "task": task,
-                 "env": {"action_repeat": env.action_repeat, "episode_steps": env.episode_steps},
-                 "dataset": {"path": str(dataset), "views": views, "image_size": agent.image_size,
-                             "action_dim": agent.action_dim}}
+        extra = {
+            "recipe": recipe.to_dict(),
+            "kind": "finetune",
+            "task": task,
+            "env": {"action_repeat": env.action_repeat, "episode_steps": env.episode_steps},
+            "dataset": {
+                "path": str(dataset),
+                "views": views,
+                "image_size": agent.image_size,
+                "action_dim": agent.action_dim,
+            },
+        }
         next_eval = (counters["env_steps"] // ft.eval_every + 1) * ft.eval_every
         next_checkpoint = (counters["env_steps"] // ft.checkpoint_every + 1) * ft.checkpoint_every
-        console.print(f"finetune {agent.method} on {task} (views {','.join(views)}) from env step "
-                      f"{counters['env_steps']}; episodes appended to {dataset}; run {out}")
+        console.print(
+            f"finetune {agent.method} on {task} (views {','.join(views)}) from env step "
+            f"{counters['env_steps']}; episodes appended to {dataset}; run {out}"
+        )
         start = time.perf_counter()
         metrics: dict[str, float] = {}
-        with BackgroundDatasetWriter(spec) as writer, StepProgress(
-                f"finetune {agent.method}", total=ft.env_steps, start=counters["env_steps"],
-                enabled=show_progress, unit="env step") as bar:
+        with (
+            BackgroundDatasetWriter(spec) as writer,
+            StepProgress(
+                f"finetune {agent.method}",
+                total=ft.env_steps,
+                start=counters["env_steps"],
+                enabled=show_progress,
+                unit="env step",
+            ) as bar,
+        ):
+
             def after_step() -> None:
                 nonlocal metrics, last
                 counters["env_steps"] += 1
@@ -183,34 +238,55 @@ def _finetune(task: str, out: Path, recipe: Recipe, dataset: Path, from_run: Pat
                     bar.update(counters["env_steps"], _progress_info(metrics), updates=counters["updates"])
 
             while counters["env_steps"] < ft.env_steps:
-                episode = play_episode(env, policy, seed=train.seed + writer.next_episode_index,
-                                       after_step=after_step)
+                episode = play_episode(env, policy, seed=train.seed + writer.next_episode_index, after_step=after_step)
                 writer.submit(episode)
                 cache.append_episode(episode)
                 counters["episodes"] += 1
                 stored = {**counters}
-                log.write(counters["env_steps"], {"episode_return": episode.episode_return,
-                                                  "episode_length": len(episode), **metrics,
-                                                  "env_steps_per_s": counters["env_steps"] / (time.perf_counter() - start)})
+                log.write(
+                    counters["env_steps"],
+                    {
+                        "episode_return": episode.episode_return,
+                        "episode_length": len(episode),
+                        **metrics,
+                        "env_steps_per_s": counters["env_steps"] / (time.perf_counter() - start),
+                    },
+                )
                 info = {"return": episode.episode_return, **_progress_info(metrics)}
                 bar.update(counters["env_steps"], info, updates=counters["updates"])
                 out_of_time = ft.max_minutes > 0 and time.perf_counter() - start > 60 * ft.max_minutes
                 done = counters["env_steps"] >= ft.env_steps or out_of_time
                 if counters["env_steps"] >= next_eval or done:
-                    returns, _ = evaluate_agent(agent, task, views, ft.eval_episodes, episode_steps=episode_steps,
-                                                seed=10_000_000 + counters["env_steps"])
+                    returns, _ = evaluate_agent(
+                        agent,
+                        task,
+                        views,
+                        ft.eval_episodes,
+                        episode_steps=episode_steps,
+                        seed=10_000_000 + counters["env_steps"],
+                    )
                     mean = sum(returns) / len(returns)
                     eval_returns.append((counters["env_steps"], mean))
-                    log.write(counters["env_steps"], {"return": mean, "return_std": float(torch.tensor(returns).std(
-                        unbiased=False)) if len(returns) > 1 else 0.0}, prefix="eval")
-                    next_eval += ft.eval_every * max(1, math.ceil((counters["env_steps"] - next_eval + 1) / ft.eval_every))
+                    log.write(
+                        counters["env_steps"],
+                        {
+                            "return": mean,
+                            "return_std": float(torch.tensor(returns).std(unbiased=False)) if len(returns) > 1 else 0.0,
+                        },
+                        prefix="eval",
+                    )
+                    next_eval += ft.eval_every * max(
+                        1, math.ceil((counters["env_steps"] - next_eval + 1) / ft.eval_every)
+                    )
                 if counters["env_steps"] >= next_checkpoint or done:
                     last = checkpoint()
                     next_checkpoint += ft.checkpoint_every * max(
-                        1, math.ceil((counters["env_steps"] - next_checkpoint + 1) / ft.checkpoint_every))
+                        1, math.ceil((counters["env_steps"] - next_checkpoint + 1) / ft.checkpoint_every)
+                    )
                 if out_of_time:
-                    console.print(f"finetune: time limit of {ft.max_minutes:g} min reached at env step "
-                                  f"{counters['env_steps']}")
+                    console.print(
+                        f"finetune: time limit of {ft.max_minutes:g} min reached at env step {counters['env_steps']}"
+                    )
                     break
     except KeyboardInterrupt:
         interrupted = True  # finished episodes are in the dataset (the writer drained on the way out)
@@ -219,6 +295,12 @@ def _finetune(task: str, out: Path, recipe: Recipe, dataset: Path, from_run: Pat
     finally:
         env.close()
         log.close()
-    return FinetuneResult(run_dir=out, env_steps=counters["env_steps"], episodes=counters["episodes"],
-                          dataset=dataset, checkpoint=last or latest_checkpoint(out), eval_returns=eval_returns,
-                          interrupted=interrupted)
+    return FinetuneResult(
+        run_dir=out,
+        env_steps=counters["env_steps"],
+        episodes=counters["episodes"],
+        dataset=dataset,
+        checkpoint=last or latest_checkpoint(out),
+        eval_returns=eval_returns,
+        interrupted=interrupted,
+    )

@@ -8,9 +8,19 @@ from mvd_pipeline.errors import UserError
 from mvd_pipeline.train.metrics_log import read_metrics
 
 # What a person looks at first, in this order, when present.
-CURVES = (("train", "model_loss"), ("train", "nce_accuracy"), ("train", "image_loss"), ("train", "kl"),
-          ("train", "reward_loss"), ("eval", "cross_view_retrieval"), ("eval", "reward_mse"),
-          ("train", "actor_loss"), ("train", "critic_loss"), ("eval", "return"), ("train", "episode_return"))
+CURVES = (
+    ("train", "model_loss"),
+    ("train", "nce_accuracy"),
+    ("train", "image_loss"),
+    ("train", "kl"),
+    ("train", "reward_loss"),
+    ("eval", "cross_view_retrieval"),
+    ("eval", "reward_mse"),
+    ("train", "actor_loss"),
+    ("train", "critic_loss"),
+    ("eval", "return"),
+    ("train", "episode_return"),
+)
 
 
 def plot_run(run_dir: Path, out: Path | None = None) -> Path:
@@ -37,7 +47,7 @@ def plot_run(run_dir: Path, out: Path | None = None) -> Path:
         ax.set_xlabel("step", fontsize=8)
         ax.tick_params(labelsize=7)
         ax.grid(alpha=0.3)
-    for ax in list(axes.flat)[len(panels):]:
+    for ax in list(axes.flat)[len(panels) :]:
         ax.axis("off")
     fig.suptitle(str(run_dir), fontsize=9)
     fig.tight_layout()

@@ -25,8 +25,14 @@ import torch
 from mvd_pipeline.config import Recipe
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.progress import StepProgress, console
-from mvd_pipeline.train.checkpoint import (check_resumable, load_checkpoint, restore_learner, resume_point, run_folder_lock,
-                                           save_checkpoint)
+from mvd_pipeline.train.checkpoint import (
+    check_resumable,
+    load_checkpoint,
+    restore_learner,
+    resume_point,
+    run_folder_lock,
+    save_checkpoint,
+)
 from mvd_pipeline.train.diagnostics import held_out_metrics, reconstruction_figure
 from mvd_pipeline.train.metrics_log import MetricsLog
 from mvd_pipeline.train.probe import PretrainProbe
@@ -84,7 +90,7 @@ class Distributed:
         flat /= self.world
         offset = 0
         for g in grads:
-            g.copy_(flat[offset:offset + g.numel()].view_as(g))
+            g.copy_(flat[offset : offset + g.numel()].view_as(g))
             offset += g.numel()
 
     def parameter_checksums(self, module: torch.nn.Module) -> list[float]:
@@ -137,9 +143,13 @@ def checkpoint_due(minutes: float, since: float) -> bool:
 def _check_finite(metrics: dict[str, float], step: int, last_checkpoint: Path | None) -> None:
     for name, value in metrics.items():
         if not math.isfinite(value):
-            kept = f"the last good checkpoint is {last_checkpoint}" if last_checkpoint else "no checkpoint was written yet"
-            raise NonFiniteLoss(f"loss term {name} became {value} at step {step}; the run stopped and {kept} "
-                                "(try a lower world_model.lr or --set agent.bf16=false)")
+            kept = (
+                f"the last good checkpoint is {last_checkpoint}" if last_checkpoint else "no checkpoint was written yet"
+            )
+            raise NonFiniteLoss(
+                f"loss term {name} became {value} at step {step}; the run stopped and {kept} "
+                "(try a lower world_model.lr or --set agent.bf16=false)"
+            )
 
 
 def _update(learner, batch: dict, train_behavior: bool) -> dict[str, float]:
@@ -156,15 +166,22 @@ def _progress_info(metrics: dict[str, float]) -> dict[str, float]:
     return {k: metrics[k] for k in keys if k in metrics}
 
 
-def pretrain(dataset: str | Path, recipe: Recipe, out: Path, resume: bool = False, root: Path = Path("datasets"),
-             show_progress: bool = True) -> PretrainResult:
+def pretrain(
+    dataset: str | Path,
+    recipe: Recipe,
+    out: Path,
+    resume: bool = False,
+    root: Path = Path("datasets"),
+    show_progress: bool = True,
+) -> PretrainResult:
     """Train `recipe` on `dataset` into the run folder `out` (held locked for the whole run)."""
     with run_folder_lock(Path(out)):
         return _pretrain(dataset, recipe, Path(out), resume, root, show_progress)
 
 
-def _pretrain(dataset: str | Path, recipe: Recipe, out: Path, resume: bool, root: Path,
-              show_progress: bool) -> PretrainResult:
+def _pretrain(
+    dataset: str | Path, recipe: Recipe, out: Path, resume: bool, root: Path, show_progress: bool
+) -> PretrainResult:
     from mvd_pipeline.data.cache import EpisodeCache, open_dataset, split_episodes
     from mvd_pipeline.data.sampler import SequenceSampler
     from mvd_pipeline.models import Learner, build_agent, get_method
@@ -178,8 +195,10 @@ def _pretrain(dataset: str | Path, recipe: Recipe, out: Path, resume: bool, root
     previous = resume_point(out, resume)
     checkpoint = load_checkpoint(previous) if previous is not None else None
     if checkpoint is not None and checkpoint.agent_description["method"] != recipe.method:
-        raise UserError(f"cannot resume {out}: its checkpoint is a {checkpoint.agent_description['method']} model, "
-                        f"not {recipe.method}; pass --method {checkpoint.agent_description['method']} or another --out")
+        raise UserError(
+            f"cannot resume {out}: its checkpoint is a {checkpoint.agent_description['method']} model, "
+            f"not {recipe.method}; pass --method {checkpoint.agent_description['method']} or another --out"
+        )
     device = resolve_device(train.device)
     dist = init_distributed(device)
 
@@ -187,9 +206,13 @@ def _pretrain(dataset: str | Path, recipe: Recipe, out: Path, resume: bool, root
     views = [v for v in train.views.split(",") if v] or None
     if checkpoint is not None:
         views = checkpoint.state["dataset"]["views"]
-    cache = EpisodeCache.load_or_build(path, views=views, image_size=64 if checkpoint is None
-                                       else checkpoint.agent_description["image_size"],
-                                       progress=show_progress and dist.main, min_views=min_views(recipe.method))
+    cache = EpisodeCache.load_or_build(
+        path,
+        views=views,
+        image_size=64 if checkpoint is None else checkpoint.agent_description["image_size"],
+        progress=show_progress and dist.main,
+        min_views=min_views(recipe.method),
+    )
     train_episodes, held_out = split_episodes(cache.num_episodes, train.holdout_fraction, seed=train.seed)
 
     agent_config = dataclasses.replace(recipe.agent, device=str(device))
@@ -207,14 +230,37 @@ def _pretrain(dataset: str | Path, recipe: Recipe, out: Path, resume: bool, root
     dist.broadcast_parameters(agent)
 
     # A resumed run draws new batches (seed depends on the step), reproducibly.
-    sampler = SequenceSampler(cache, train.batch_size, train.seq_len, seed=train.seed + 1000 * dist.rank + step,
-                              device=device, prefetch=train.prefetch, episodes=train_episodes)
-    eval_sampler = SequenceSampler(cache, min(train.batch_size, 8), train.seq_len, seed=train.seed + 7,
-                                   device=device, prefetch=0, episodes=held_out or train_episodes)
-    extra = {"recipe": recipe.to_dict(), "kind": "pretrain",
-             "dataset": {"path": str(path), "views": list(cache.views), "image_size": cache.image_size,
-                         "action_dim": cache.action_dim, "episodes": cache.num_episodes, "frames": cache.num_frames,
-                         "held_out": list(held_out)}}
+    sampler = SequenceSampler(
+        cache,
+        train.batch_size,
+        train.seq_len,
+        seed=train.seed + 1000 * dist.rank + step,
+        device=device,
+        prefetch=train.prefetch,
+        episodes=train_episodes,
+    )
+    eval_sampler = SequenceSampler(
+        cache,
+        min(train.batch_size, 8),
+        train.seq_len,
+        seed=train.seed + 7,
+        device=device,
+        prefetch=0,
+        episodes=held_out or train_episodes,
+    )
+    extra = {
+        "recipe": recipe.to_dict(),
+        "kind": "pretrain",
+        "dataset": {
+            "path": str(path),
+            "views": list(cache.views),
+            "image_size": cache.image_size,
+            "action_dim": cache.action_dim,
+            "episodes": cache.num_episodes,
+            "frames": cache.num_frames,
+            "held_out": list(held_out),
+        },
+    }
     # The linear state probe in the held-out metrics (None: no state in the dataset, nothing held out, or off).
     probe = PretrainProbe.create(cache, path, train_episodes, held_out, train.probe_episodes) if dist.main else None
     log = MetricsLog(out, enabled=dist.main)
@@ -222,12 +268,15 @@ def _pretrain(dataset: str | Path, recipe: Recipe, out: Path, resume: bool, root
     last = previous if checkpoint is not None else None
     interrupted = False
     if dist.main:
-        console.print(f"pretrain {recipe.method} on {path} ({cache.num_episodes} episodes, views "
-                      f"{','.join(cache.views)}; {len(held_out)} held out) -> {out}, device {device}"
-                      + (f", {dist.world} processes" if dist.world > 1 else ""))
+        console.print(
+            f"pretrain {recipe.method} on {path} ({cache.num_episodes} episodes, views "
+            f"{','.join(cache.views)}; {len(held_out)} held out) -> {out}, device {device}"
+            + (f", {dist.world} processes" if dist.world > 1 else "")
+        )
     try:
-        with StepProgress(f"pretrain {recipe.method}", total=train.steps, start=step,
-                          enabled=show_progress and dist.main) as bar:
+        with StepProgress(
+            f"pretrain {recipe.method}", total=train.steps, start=step, enabled=show_progress and dist.main
+        ) as bar:
             started = saved_at = time.perf_counter()
             out_of_time = False
             final = step >= train.steps  # a resumed run that already finished trains no more
@@ -248,11 +297,13 @@ def _pretrain(dataset: str | Path, recipe: Recipe, out: Path, resume: bool, root
                     if probe is not None:
                         values.update(probe.metrics(agent))
                     log.write(step, values, prefix="eval")
-                    picture = reconstruction_figure(agent, batch, out / "pictures" / f"step-{step:09d}.png",
-                                                    list(cache.views))
+                    picture = reconstruction_figure(
+                        agent, batch, out / "pictures" / f"step-{step:09d}.png", list(cache.views)
+                    )
                     pictures.append(picture)
-                if dist.main and (step % train.checkpoint_every == 0 or final
-                                  or checkpoint_due(train.checkpoint_minutes, saved_at)):
+                if dist.main and (
+                    step % train.checkpoint_every == 0 or final or checkpoint_due(train.checkpoint_minutes, saved_at)
+                ):
                     last = save_checkpoint(out, step, learner, extra, keep=train.keep_checkpoints)
                     saved_at = time.perf_counter()
             if out_of_time and dist.main:
@@ -269,5 +320,6 @@ def _pretrain(dataset: str | Path, recipe: Recipe, out: Path, resume: bool, root
         sampler.close()
         eval_sampler.close()
         log.close()
-    return PretrainResult(run_dir=out, step=step, checkpoint=last, metrics=log.path, pictures=pictures,
-                          interrupted=interrupted)
+    return PretrainResult(
+        run_dir=out, step=step, checkpoint=last, metrics=log.path, pictures=pictures, interrupted=interrupted
+    )

@@ -42,7 +42,7 @@ import torch
 
 from mvd_pipeline.errors import UserError
 
-RIDGE_C = tuple(10.0 ** k for k in range(-5, 4))  # alpha = c * (fit steps), searched
+RIDGE_C = tuple(10.0**k for k in range(-5, 4))  # alpha = c * (fit steps), searched
 INNER_FOLDS = 4  # the strength is picked by k-fold over the fit episodes
 MIN_EPISODES = 2
 Groups = list[tuple[str, int]]
@@ -74,9 +74,14 @@ def _batches(episodes: Iterable[dict], max_frames: int):
 
 
 @torch.no_grad()
-def episode_features(agent, episodes: Iterable[dict], views: Sequence[str],
-                     subsets: Sequence[tuple[str, Sequence[str]]], max_frames: int = 4096,
-                     chunk: int = 512) -> dict[str, list[np.ndarray]]:
+def episode_features(
+    agent,
+    episodes: Iterable[dict],
+    views: Sequence[str],
+    subsets: Sequence[tuple[str, Sequence[str]]],
+    max_frames: int = 4096,
+    chunk: int = 512,
+) -> dict[str, list[np.ndarray]]:
     """Filtered features (L, F) float32 of whole episodes, for each view subset.
 
     episodes: dicts with "images" (L, V, 3, H, W) uint8 in `views` order and "action" (L, A) in
@@ -101,8 +106,9 @@ def episode_features(agent, episodes: Iterable[dict], views: Sequence[str],
             v = images.shape[2]
             if v != len(views) or v != wm.num_views:
                 raise UserError(f"episodes have {v} cameras, the model {wm.num_views} ({', '.join(views)})")
-            action = torch.from_numpy(np.stack([np.asarray(e["action"], np.float32).reshape(t, -1)
-                                                for e in batch])).to(device)
+            action = torch.from_numpy(np.stack([np.asarray(e["action"], np.float32).reshape(t, -1) for e in batch])).to(
+                device
+            )
             prev = torch.zeros_like(action)
             prev[:, 1:] = action[:, :-1]
             is_first = torch.zeros(b, t, dtype=torch.bool, device=device)
@@ -113,7 +119,7 @@ def episode_features(agent, episodes: Iterable[dict], views: Sequence[str],
                 parts = []
                 with agent.autocast():
                     for i in range(0, b * t, chunk):
-                        x = flat[i:i + chunk].to(device)
+                        x = flat[i : i + chunk].to(device)
                         m = None if keep is None else keep.to(device).expand(len(x), v)
                         parts.append(wm.encoder(wm.encoder_input(x, m)).float().reshape(len(x), wm.experts, -1))
                 return torch.cat(parts).reshape(b, t, wm.experts, -1)
@@ -124,11 +130,15 @@ def episode_features(agent, episodes: Iterable[dict], views: Sequence[str],
                 mask = None
             else:  # the embeddings do not depend on the mask
                 embed = embed_of(None).repeat(s, 1, 1, 1)
-                mask = None if all(bool(k.all()) for k in keeps) else \
-                    torch.cat([k.to(device).expand(b, t, v) for k in keeps])
+                mask = (
+                    None
+                    if all(bool(k.all()) for k in keeps)
+                    else torch.cat([k.to(device).expand(b, t, v) for k in keeps])
+                )
             with agent.autocast():
-                h, z, _, _ = wm.rssm.observe(embed, prev.repeat(s, 1, 1), is_first.repeat(s, 1),
-                                             wm.expert_mask(mask), sample=False)
+                h, z, _, _ = wm.rssm.observe(
+                    embed, prev.repeat(s, 1, 1), is_first.repeat(s, 1), wm.expert_mask(mask), sample=False
+                )
                 feat = wm.feat(h, z).float().cpu().numpy().reshape(s, b, t, -1)
             for j, (name, _) in enumerate(subsets):
                 out[name].extend(feat[j, i] for i in range(b))
@@ -165,7 +175,7 @@ def _standardise(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     huge input that another episode's small change turns into a wild prediction."""
     mean = a.mean(0)
     std = a.std(0)
-    typical = float(np.sqrt(np.mean(std ** 2))) if std.size else 0.0
+    typical = float(np.sqrt(np.mean(std**2))) if std.size else 0.0
     scale = np.maximum(std, 1e-2 * typical) if typical > 0 else np.ones_like(std)
     scale[scale <= 0] = 1.0
     return mean, scale
@@ -183,8 +193,13 @@ def _solver(x: np.ndarray, y: np.ndarray):
     return lambda alpha: x.T @ (vecs @ (proj / (np.maximum(evals, 0.0) + alpha)[:, None]))
 
 
-def fit_ridge(x: np.ndarray, y: np.ndarray, episode: np.ndarray | None = None, groups: Groups | None = None,
-              cs: Sequence[float] = RIDGE_C) -> Ridge:
+def fit_ridge(
+    x: np.ndarray,
+    y: np.ndarray,
+    episode: np.ndarray | None = None,
+    groups: Groups | None = None,
+    cs: Sequence[float] = RIDGE_C,
+) -> Ridge:
     """Ridge from features x (N, F) to targets y (N, S); the strength picked per target group on
     held-out fit episodes.
 
@@ -205,7 +220,7 @@ def fit_ridge(x: np.ndarray, y: np.ndarray, episode: np.ndarray | None = None, g
     # A feature constant on the fit steps (an unused class, a dead unit) gets no weight at all: it has
     # nothing to fit with, and another episode where it moves must not move the prediction.
     std = x.std(0)
-    keep = std > 1e-6 * max(float(np.sqrt(np.mean(std ** 2))), 1e-12)
+    keep = std > 1e-6 * max(float(np.sqrt(np.mean(std**2))), 1e-12)
     x_mean, x_scale = _standardise(x)
     y_mean, y_scale = _standardise(y)
     xs, ys = ((x - x_mean) / x_scale)[:, keep], (y - y_mean) / y_scale
@@ -222,7 +237,7 @@ def fit_ridge(x: np.ndarray, y: np.ndarray, episode: np.ndarray | None = None, g
         folds = [np.isin(ids, distinct[j::k]) for j in range(k)]
     else:  # one episode: its last quarter of steps
         val = np.zeros(len(x), bool)
-        val[len(x) - max(1, len(x) // 4):] = True
+        val[len(x) - max(1, len(x) // 4) :] = True
         folds = [val]
     bounds = np.cumsum([0] + [size for _, size in groups])
     chosen = {name: 1e-2 for name, _ in groups}  # when there is too little to search on
@@ -268,7 +283,7 @@ def r2_by_group(y: np.ndarray, pred: np.ndarray, groups: Groups) -> dict[str, fl
     sst = ((y - y.mean(0)) ** 2).sum(0)
     out, start = {}, 0
     for name, size in groups:
-        e, s = float(sse[start:start + size].sum()), float(sst[start:start + size].sum())
+        e, s = float(sse[start : start + size].sum()), float(sst[start : start + size].sum())
         out[name] = 1.0 - e / s if s > 1e-12 * max(1, len(y)) else float("nan")
         start += size
     return out
@@ -279,8 +294,13 @@ def mean_r2(r2: dict[str, float]) -> float:
     return float(np.mean(values)) if values else float("nan")
 
 
-def fit_and_score(fit_x: Sequence[np.ndarray], fit_y: Sequence[np.ndarray], score_x: Sequence[np.ndarray],
-                  score_y: Sequence[np.ndarray], groups: Groups) -> tuple[dict[str, float], Ridge]:
+def fit_and_score(
+    fit_x: Sequence[np.ndarray],
+    fit_y: Sequence[np.ndarray],
+    score_x: Sequence[np.ndarray],
+    score_y: Sequence[np.ndarray],
+    groups: Groups,
+) -> tuple[dict[str, float], Ridge]:
     """Fit on the fit episodes (lists of (L, F) / (L, S)), score per group on the score episodes."""
     episode = np.concatenate([np.full(len(a), i) for i, a in enumerate(fit_x)])
     ridge = fit_ridge(np.concatenate(fit_x), np.concatenate(fit_y), episode, groups)
@@ -288,8 +308,9 @@ def fit_and_score(fit_x: Sequence[np.ndarray], fit_y: Sequence[np.ndarray], scor
     return r2_by_group(y, ridge.predict(np.concatenate(score_x)), groups), ridge
 
 
-def cross_validated_r2(xs: Sequence[np.ndarray], ys: Sequence[np.ndarray], groups: Groups,
-                       folds: int = 5) -> dict[str, float]:
+def cross_validated_r2(
+    xs: Sequence[np.ndarray], ys: Sequence[np.ndarray], groups: Groups, folds: int = 5
+) -> dict[str, float]:
     """k-fold over episodes (k = min(episodes, folds); episode i in fold i mod k): every episode is
     predicted by a probe fit on the others; R^2 over all the pooled predictions. Needs 2+ episodes."""
     if len(xs) < MIN_EPISODES:
@@ -298,8 +319,12 @@ def cross_validated_r2(xs: Sequence[np.ndarray], ys: Sequence[np.ndarray], group
     preds = [None] * len(xs)
     for fold in range(k):
         fit = [i for i in range(len(xs)) if i % k != fold]
-        ridge = fit_ridge(np.concatenate([xs[i] for i in fit]), np.concatenate([ys[i] for i in fit]),
-                          np.concatenate([np.full(len(xs[i]), i) for i in fit]), groups)
+        ridge = fit_ridge(
+            np.concatenate([xs[i] for i in fit]),
+            np.concatenate([ys[i] for i in fit]),
+            np.concatenate([np.full(len(xs[i]), i) for i in fit]),
+            groups,
+        )
         for i in range(len(xs)):
             if i % k == fold:
                 preds[i] = ridge.predict(xs[i])
@@ -338,8 +363,9 @@ def read_states(path: Path, episodes: Sequence[int]) -> dict[int, np.ndarray]:
     parts: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
     for file in sorted((Path(path) / "data").glob("*/*.parquet")):
         try:
-            table = pq.read_table(file, columns=["episode_index", "frame_index", STATE],
-                                  filters=[("episode_index", "in", wanted)])
+            table = pq.read_table(
+                file, columns=["episode_index", "frame_index", STATE], filters=[("episode_index", "in", wanted)]
+            )
         except (OSError, pa.ArrowException) as e:
             raise _corrupt(file, e) from e
         if len(table) == 0:
@@ -353,8 +379,9 @@ def read_states(path: Path, episodes: Sequence[int]) -> dict[int, np.ndarray]:
     out = {}
     for ep in wanted:
         if ep not in parts:
-            raise UserError(f"episode {ep} has no rows in {path}/data; the dataset is damaged, re-download "
-                            "or re-collect it")
+            raise UserError(
+                f"episode {ep} has no rows in {path}/data; the dataset is damaged, re-download or re-collect it"
+            )
         frame = np.concatenate([f for f, _ in parts[ep]])
         state = np.concatenate([s for _, s in parts[ep]])
         out[ep] = state[np.argsort(frame, kind="stable")]
@@ -374,8 +401,16 @@ def _spread(items: Sequence[int], at_most: int) -> list[int]:
 # One probe over view subsets
 
 
-def probe_subsets(agent, cache, views: Sequence[str], fit_eps: Sequence[int], score_eps: Sequence[int],
-                  states: dict[int, np.ndarray], groups: Groups, each_view: bool = True) -> list[dict]:
+def probe_subsets(
+    agent,
+    cache,
+    views: Sequence[str],
+    fit_eps: Sequence[int],
+    score_eps: Sequence[int],
+    states: dict[int, np.ndarray],
+    groups: Groups,
+    each_view: bool = True,
+) -> list[dict]:
     """Rows {"subset", "present", "r2": {group: R^2}, "mean", "ridge_c": {group: c}} for each view subset."""
     subsets = view_subsets(views, each_view)
     order = list(fit_eps) + list(score_eps)
@@ -384,8 +419,10 @@ def probe_subsets(agent, cache, views: Sequence[str], fit_eps: Sequence[int], sc
         for ep in order:
             data = cache.episode(ep)
             if len(data["action"]) != len(states[ep]):
-                raise UserError(f"episode {ep} has {len(data['action'])} cached frames but {len(states[ep])} "
-                                "state rows; the dataset is damaged, re-download or re-collect it")
+                raise UserError(
+                    f"episode {ep} has {len(data['action'])} cached frames but {len(states[ep])} "
+                    "state rows; the dataset is damaged, re-download or re-collect it"
+                )
             yield {"images": data["images"], "action": data["action"]}
 
     feats = episode_features(agent, load(), views, subsets)
@@ -393,8 +430,9 @@ def probe_subsets(agent, cache, views: Sequence[str], fit_eps: Sequence[int], sc
     n_fit = len(fit_eps)
     for name, present in subsets:
         f = feats[name]
-        r2, ridge = fit_and_score(f[:n_fit], [states[e] for e in fit_eps], f[n_fit:],
-                                  [states[e] for e in score_eps], groups)
+        r2, ridge = fit_and_score(
+            f[:n_fit], [states[e] for e in fit_eps], f[n_fit:], [states[e] for e in score_eps], groups
+        )
         rows.append({"subset": name, "present": list(present), "r2": r2, "mean": mean_r2(r2), "ridge_c": ridge.c})
     return rows
 
@@ -414,8 +452,7 @@ class PretrainProbe:
     """The probe at pretrain's `eval_every`: fit on up to `episodes` training episodes (evenly
     spread), score on up to `episodes` held-out ones, every view subset. States are read once."""
 
-    def __init__(self, cache, dataset_path: Path, train_eps: Sequence[int], held_out: Sequence[int],
-                 episodes: int = 8):
+    def __init__(self, cache, dataset_path: Path, train_eps: Sequence[int], held_out: Sequence[int], episodes: int = 8):
         from mvd_pipeline.data.writer import read_info
 
         self.cache = cache
@@ -426,7 +463,7 @@ class PretrainProbe:
         self.states = read_states(dataset_path, self.fit_eps + self.score_eps)
 
     @classmethod
-    def create(cls, cache, dataset_path: Path, train_eps, held_out, episodes: int = 8) -> "PretrainProbe | None":
+    def create(cls, cache, dataset_path: Path, train_eps, held_out, episodes: int = 8) -> PretrainProbe | None:
         """None when there is nothing to probe: no state in the dataset, no held-out episode, or off."""
         from mvd_pipeline.data.features import STATE
         from mvd_pipeline.data.writer import read_info
@@ -479,8 +516,9 @@ def write_plot(path: Path, rows: list[dict], groups: Groups, title: str) -> Path
         low = min(low, float(shown.min()))
         ax.bar(x + (i - (len(rows) - 1) / 2) * width, shown, width, label=r["subset"])
     ax.axhline(0.0, color="black", lw=0.8)
-    ax.set_xticks(x, names, rotation=30 if len(names) > 6 else 0, ha="right" if len(names) > 6 else "center",
-                  fontsize=8)
+    ax.set_xticks(
+        x, names, rotation=30 if len(names) > 6 else 0, ha="right" if len(names) > 6 else "center", fontsize=8
+    )
     ax.set_ylim(min(-0.1, low - 0.05), 1.05)
     ax.set_ylabel("held-out R$^2$" + (" (below -1 drawn at -1)" if low <= -1.0 else ""), fontsize=8)
     ax.set_title(title, fontsize=9)
@@ -540,16 +578,21 @@ def choose_split(state: dict, path: Path, num_episodes: int) -> tuple[list[int],
         if held:
             fit = [i for i in range(n_run) if i not in set(held)]
             score = held + list(range(n_run, num_episodes))
-            return fit, score, (f"the run's own split (holdout {fraction:g}, seed {seed}): scored on episodes it "
-                                "never trained on")
+            return (
+                fit,
+                score,
+                (f"the run's own split (holdout {fraction:g}, seed {seed}): scored on episodes it never trained on"),
+            )
     fit, score = split_episodes(num_episodes, fraction if fraction > 0 else 0.25, seed)
     if not same:
         why = "the run was not trained on this dataset: every episode is new to it"
     elif state.get("kind") == "finetune":
         why = "the run trained on every episode of this dataset (finetune), so the scored ones are not unseen"
     elif isinstance(n_run, int) and n_run > num_episodes:
-        why = (f"the run trained on {n_run} episodes of this dataset and it now has {num_episodes}, so its split "
-               "does not apply and the scored ones may not be unseen")
+        why = (
+            f"the run trained on {n_run} episodes of this dataset and it now has {num_episodes}, so its split "
+            "does not apply and the scored ones may not be unseen"
+        )
     else:
         why = "the run held out no episodes of this dataset, so the scored ones are not unseen"
     return fit, score, f"a seeded split (holdout {fraction if fraction > 0 else 0.25:g}, seed {seed}); {why}"
@@ -564,9 +607,16 @@ def _limit(fit: list[int], score: list[int], episodes: int | None) -> tuple[list
     return _spread(fit, n_fit), _spread(score, n_score)
 
 
-def probe_run(run: Path, dataset: str | Path, root: Path = Path("datasets"), episodes: int | None = None,
-              json_out: Path | None = None, plot_out: Path | None = None, device: str = "cpu",
-              show_progress: bool = True) -> ProbeReport:
+def probe_run(
+    run: Path,
+    dataset: str | Path,
+    root: Path = Path("datasets"),
+    episodes: int | None = None,
+    json_out: Path | None = None,
+    plot_out: Path | None = None,
+    device: str = "cpu",
+    show_progress: bool = True,
+) -> ProbeReport:
     """`mvd probe`: every check first (one-line UserError, nothing written), then the probe, then the
     JSON and PNG (each written to a temp name and renamed)."""
     from mvd_pipeline.data.cache import EpisodeCache, open_dataset
@@ -584,22 +634,30 @@ def probe_run(run: Path, dataset: str | Path, root: Path = Path("datasets"), epi
     info = read_info(path)
     features = info["features"]
     if STATE not in features:
-        raise UserError(f"{path} has no {STATE} feature, so there is no true state to probe; use a dataset "
-                        "recorded by `mvd collect`")
+        raise UserError(
+            f"{path} has no {STATE} feature, so there is no true state to probe; use a dataset "
+            "recorded by `mvd collect`"
+        )
     cameras = views_of(features)
     missing = [v for v in views if v not in cameras]
     if missing:
-        raise UserError(f"{path.name} has no camera {missing[0]!r} that the model uses (model views: "
-                        f"{', '.join(views)}; dataset cameras: {', '.join(cameras) or 'none'}); probe with a "
-                        "dataset of the model's task and cameras")
+        raise UserError(
+            f"{path.name} has no camera {missing[0]!r} that the model uses (model views: "
+            f"{', '.join(views)}; dataset cameras: {', '.join(cameras) or 'none'}); probe with a "
+            "dataset of the model's task and cameras"
+        )
     action_dim = int(np.prod(features["action"]["shape"])) if "action" in features else -1
     if action_dim != description["action_dim"]:
-        raise UserError(f"{path.name} has {action_dim}-dim actions, the model {description['action_dim']}; "
-                        "probe with a dataset of the model's task")
+        raise UserError(
+            f"{path.name} has {action_dim}-dim actions, the model {description['action_dim']}; "
+            "probe with a dataset of the model's task"
+        )
     total = int(info.get("total_episodes", 0))
     if total < MIN_EPISODES:
-        raise UserError(f"{path.name} has {total} episode(s); the probe needs at least {MIN_EPISODES} "
-                        "(fit on some, score on others): collect more")
+        raise UserError(
+            f"{path.name} has {total} episode(s); the probe needs at least {MIN_EPISODES} "
+            "(fit on some, score on others): collect more"
+        )
     fit, score, source = choose_split(checkpoint.state, path, total)
     fit, score = _limit(fit, score, episodes)
     groups = dataset_state_groups(info)
@@ -612,38 +670,68 @@ def probe_run(run: Path, dataset: str | Path, root: Path = Path("datasets"), epi
             raise UserError(f"cannot write {target}: {parent} is not writable; pass another --json/--plot")
 
     agent = agent_from_checkpoint(checkpoint, device)
-    cache = EpisodeCache.load_or_build(path, views=views, image_size=description["image_size"],
-                                       progress=show_progress)
+    cache = EpisodeCache.load_or_build(path, views=views, image_size=description["image_size"], progress=show_progress)
     states = read_states(path, fit + score)
     start = time.perf_counter()
     rows = probe_subsets(agent, cache, views, fit, score, states, groups)
     seconds = time.perf_counter() - start
     steps = {"fit": int(sum(len(states[e]) for e in fit)), "score": int(sum(len(states[e]) for e in score))}
     summary = {
-        "run": str(run_dir), "checkpoint": str(checkpoint.path), "step": checkpoint.step,
-        "method": description["method"], "fusion": "stack" if agent.world_model.stacked else "poe",
-        "dataset": str(path), "views": views,
+        "run": str(run_dir),
+        "checkpoint": str(checkpoint.path),
+        "step": checkpoint.step,
+        "method": description["method"],
+        "fusion": "stack" if agent.world_model.stacked else "poe",
+        "dataset": str(path),
+        "views": views,
         "groups": [{"name": g, "size": s} for g, s in groups],
         "split": {"fit_episodes": fit, "score_episodes": score, "steps": steps, "source": source},
         "features": f"(h, z) filtered with posterior modes, {agent.world_model.feat_dim} floats per step",
-        "ridge": {"standardised": "features and targets, on the fit steps",
-                  "alpha": "c * fit steps, c picked from " + ", ".join(f"{c:g}" for c in RIDGE_C)
-                           + " per state group by 4-fold cross-validation over the fit episodes, then refit on all"},
+        "ridge": {
+            "standardised": "features and targets, on the fit steps",
+            "alpha": "c * fit steps, c picked from "
+            + ", ".join(f"{c:g}" for c in RIDGE_C)
+            + " per state group by 4-fold cross-validation over the fit episodes, then refit on all",
+        },
         "r2": "1 - SSE/SST per state group, summed over its dimensions and the scored steps",
-        "subsets": rows, "seconds": round(seconds, 3),
+        "subsets": rows,
+        "seconds": round(seconds, 3),
     }
-    title = (f"{description['method']} step {checkpoint.step} on {path.name}: linear probe of the state, "
-             f"{_count(len(score), 'held-out episode')}")
+    title = (
+        f"{description['method']} step {checkpoint.step} on {path.name}: linear probe of the state, "
+        f"{_count(len(score), 'held-out episode')}"
+    )
     write_plot(plot_path, rows, groups, title)
     write_json_atomic(json_path, _json_safe(summary))
-    header = (f"linear probe of {path.name}'s state from {description['method']} (step {checkpoint.step}): ridge "
-              f"fit on {_count(len(fit), 'episode')} ({steps['fit']} steps), R^2 on "
-              f"{_count(len(score), 'held-out episode')} ({steps['score']} steps)")
-    return ProbeReport(summary=summary, table=header + "\n" + format_table(rows, groups), json_path=json_path,
-                       plot_path=plot_path)
+    header = (
+        f"linear probe of {path.name}'s state from {description['method']} (step {checkpoint.step}): ridge "
+        f"fit on {_count(len(fit), 'episode')} ({steps['fit']} steps), R^2 on "
+        f"{_count(len(score), 'held-out episode')} ({steps['score']} steps)"
+    )
+    return ProbeReport(
+        summary=summary, table=header + "\n" + format_table(rows, groups), json_path=json_path, plot_path=plot_path
+    )
 
 
-__all__ = ["MIN_EPISODES", "PretrainProbe", "ProbeReport", "Ridge", "choose_split", "cross_validated_r2",
-           "dataset_state_groups", "episode_features", "fit_and_score", "fit_ridge", "format_table", "mean_r2",
-           "metric_values", "probe_run", "probe_subsets", "r2_by_group", "read_states", "task_state_groups",
-           "view_subsets", "write_plot"]
+__all__ = [
+    "MIN_EPISODES",
+    "PretrainProbe",
+    "ProbeReport",
+    "Ridge",
+    "choose_split",
+    "cross_validated_r2",
+    "dataset_state_groups",
+    "episode_features",
+    "fit_and_score",
+    "fit_ridge",
+    "format_table",
+    "mean_r2",
+    "metric_values",
+    "probe_run",
+    "probe_subsets",
+    "r2_by_group",
+    "read_states",
+    "task_state_groups",
+    "view_subsets",
+    "write_plot",
+]

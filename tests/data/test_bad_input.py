@@ -7,14 +7,17 @@ import pytest
 from conftest import one_line_error as _one_line_error
 
 
-@pytest.mark.parametrize("args, needles", [
-    (["collect", "no_such_task"], ["unknown task", "pendulum_dual", "reacher_blind", "lift"]),
-    (["collect", "pendulum_dual", "--episodes", "0"], ["--episodes"]),
-    (["collect", "pendulum_dual", "--episodes", "-3"], ["--episodes"]),
-    (["collect", "pendulum_dual", "--views", "above,nadir"], ["nadir", "beside"]),
-    (["collect", "pendulum_dual", "--repo-id", "no-slash"], ["USER/NAME"]),
-    (["collect", "pendulum_dual", "--policy", "expert_typo"], ["unknown policy", "random", "expert"]),
-])
+@pytest.mark.parametrize(
+    "args, needles",
+    [
+        (["collect", "no_such_task"], ["unknown task", "pendulum_dual", "reacher_blind", "lift"]),
+        (["collect", "pendulum_dual", "--episodes", "0"], ["--episodes"]),
+        (["collect", "pendulum_dual", "--episodes", "-3"], ["--episodes"]),
+        (["collect", "pendulum_dual", "--views", "above,nadir"], ["nadir", "beside"]),
+        (["collect", "pendulum_dual", "--repo-id", "no-slash"], ["USER/NAME"]),
+        (["collect", "pendulum_dual", "--policy", "expert_typo"], ["unknown policy", "random", "expert"]),
+    ],
+)
 def test_bad_collect_arguments(tmp_path, mvd, args, needles):
     result = mvd(*args, "--root", str(tmp_path / "root"), "--episode-steps", "5")
     _one_line_error(result, *needles)

@@ -1,7 +1,6 @@
 """`mvd collect`: LeRobot datasets that reload, match the simulator, append, and survive signals."""
 
 import hashlib
-import json
 import os
 import signal
 import subprocess
@@ -19,6 +18,8 @@ from mvd_pipeline.errors import UserError
 from mvd_pipeline.policies import RandomPolicy
 from mvd_pipeline.rollout import play_episode
 
+pytestmark = pytest.mark.slow  # end to end through simulators and the dataset writer
+
 STEPS = 12
 
 
@@ -29,28 +30,39 @@ def _load(path: Path, repo_id: str):
 
 
 def _tree_digest(path: Path) -> dict[str, str]:
-    return {str(p.relative_to(path)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(path.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(path)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(path.rglob("*"))
+        if p.is_file()
+    }
 
 
 def _frames(dataset, episode: int, key: str) -> np.ndarray:
     start = dataset.meta.episodes[episode]["dataset_from_index"]
     stop = dataset.meta.episodes[episode]["dataset_to_index"]
-    return np.stack([(dataset[i][key].numpy().transpose(1, 2, 0) * 255).round().astype(np.uint8)
-                     for i in range(start, stop)])
+    return np.stack(
+        [(dataset[i][key].numpy().transpose(1, 2, 0) * 255).round().astype(np.uint8) for i in range(start, stop)]
+    )
 
 
 @pytest.mark.parametrize("video", [False, True], ids=["images", "video"])
 def test_collected_dataset_reloads_and_matches_the_simulator(tmp_path, video):
-    cfg = CollectConfig(task="pendulum_dual", episodes=2, repo_id="test/pend", root=tmp_path,
-                        episode_steps=STEPS, video=video, seed=3)
+    cfg = CollectConfig(
+        task="pendulum_dual", episodes=2, repo_id="test/pend", root=tmp_path, episode_steps=STEPS, video=video, seed=3
+    )
     result = collect(cfg, show_progress=False)
     assert result.total_episodes == 2 and result.frames == 2 * STEPS
     dataset = _load(result.path, "test/pend")
     assert dataset.num_episodes == 2 and dataset.num_frames == 2 * STEPS
     assert dataset.fps == 25  # DMC control step 0.02 s x action repeat 2
-    assert {"observation.images.above", "observation.images.beside", "observation.state", "action",
-            "next.reward", "next.done"} <= set(dataset.features)
+    assert {
+        "observation.images.above",
+        "observation.images.beside",
+        "observation.state",
+        "action",
+        "next.reward",
+        "next.done",
+    } <= set(dataset.features)
 
     env = make_env("pendulum_dual", episode_steps=STEPS)
     policy = RandomPolicy(env)
@@ -76,8 +88,9 @@ def test_collected_dataset_reloads_and_matches_the_simulator(tmp_path, video):
 
 
 def test_rerun_appends_and_a_mismatched_dataset_is_refused_untouched(tmp_path):
-    cfg = CollectConfig(task="pendulum_dual", episodes=1, repo_id="test/pend", root=tmp_path,
-                        episode_steps=STEPS, video=False)
+    cfg = CollectConfig(
+        task="pendulum_dual", episodes=1, repo_id="test/pend", root=tmp_path, episode_steps=STEPS, video=False
+    )
     collect(cfg, show_progress=False)
     second = collect(cfg, show_progress=False)
     assert second.total_episodes == 2
@@ -105,8 +118,9 @@ def test_two_workers_give_the_same_dataset_as_one(tmp_path):
     assert b.num_episodes == 3 and b.num_frames == a.num_frames
     for i in range(0, a.num_frames, 5):
         np.testing.assert_allclose(a[i]["action"].numpy(), b[i]["action"].numpy())
-        np.testing.assert_array_equal(a[i]["observation.images.beside"].numpy(),
-                                      b[i]["observation.images.beside"].numpy())
+        np.testing.assert_array_equal(
+            a[i]["observation.images.beside"].numpy(), b[i]["observation.images.beside"].numpy()
+        )
     assert not (tmp_path / "test" / ".two.mvd-shards").exists()
 
 
@@ -115,20 +129,46 @@ def test_lerobot_aggregate_accepts_collected_datasets(tmp_path):
 
     paths = []
     for seed, name in ((0, "test/a"), (100, "test/b")):
-        paths.append(collect(CollectConfig(task="reacher_blind", episodes=1, repo_id=name, root=tmp_path,
-                                           episode_steps=STEPS, seed=seed), show_progress=False).path)
-    aggregate_datasets(repo_ids=["test/a", "test/b"], aggr_repo_id="test/ab", roots=paths,
-                       aggr_root=tmp_path / "test" / "ab")
+        paths.append(
+            collect(
+                CollectConfig(
+                    task="reacher_blind", episodes=1, repo_id=name, root=tmp_path, episode_steps=STEPS, seed=seed
+                ),
+                show_progress=False,
+            ).path
+        )
+    aggregate_datasets(
+        repo_ids=["test/a", "test/b"], aggr_repo_id="test/ab", roots=paths, aggr_root=tmp_path / "test" / "ab"
+    )
     merged = _load(tmp_path / "test" / "ab", "test/ab")
     assert merged.num_episodes == 2 and merged.num_frames == 2 * STEPS
 
 
 def _start_collect(root: Path, episodes: int, steps: int) -> subprocess.Popen:
     return subprocess.Popen(
-        [sys.executable, "-m", "mvd_pipeline.cli", "collect", "pendulum_dual", "--episodes", str(episodes),
-         "--episode-steps", str(steps), "--root", str(root), "--repo-id", "test/sig", "--no-video", "--quiet"],
-        env={**os.environ, "HF_HUB_OFFLINE": "1"}, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE, text=True)
+        [
+            sys.executable,
+            "-m",
+            "mvd_pipeline.cli",
+            "collect",
+            "pendulum_dual",
+            "--episodes",
+            str(episodes),
+            "--episode-steps",
+            str(steps),
+            "--root",
+            str(root),
+            "--repo-id",
+            "test/sig",
+            "--no-video",
+            "--quiet",
+        ],
+        env={**os.environ, "HF_HUB_OFFLINE": "1"},
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
 
 
 def _finished_episodes(path: Path) -> int:
@@ -155,8 +195,20 @@ def test_kill_9_loses_at_most_the_episode_in_progress(tmp_path, mvd):
     if (path / "meta" / "info.json").is_file():  # what was committed loads as it is
         assert _load(path, "test/sig").num_episodes == read_info(path)["total_episodes"]
     time.sleep(0.5)  # the writer child dies with its parent (PDEATHSIG)
-    rerun = mvd("collect", "pendulum_dual", "--episodes", "2", "--episode-steps", "40", "--root", str(tmp_path),
-                "--repo-id", "test/sig", "--no-video", "--quiet")
+    rerun = mvd(
+        "collect",
+        "pendulum_dual",
+        "--episodes",
+        "2",
+        "--episode-steps",
+        "40",
+        "--root",
+        str(tmp_path),
+        "--repo-id",
+        "test/sig",
+        "--no-video",
+        "--quiet",
+    )
     assert rerun.returncode == 0, rerun.stderr
     dataset = _load(path, "test/sig")
     assert dataset.num_episodes == finished + 2

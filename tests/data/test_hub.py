@@ -12,10 +12,20 @@ from mvd_pipeline.errors import UserError
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     root = tmp_path_factory.mktemp("hub")
-    result = collect(CollectConfig(task="reacher_blind", episodes=2, repo_id="alice/blind", root=root,
-                                   episode_steps=6, video=False), show_progress=False)
-    hub.append_provenance(result.path, {"command": "mvd collect reacher_blind --episodes 2", "policy": "random",
-                                        "seed": 0, "episodes_added": 2, "version": "test"})
+    result = collect(
+        CollectConfig(task="reacher_blind", episodes=2, repo_id="alice/blind", root=root, episode_steps=6, video=False),
+        show_progress=False,
+    )
+    hub.append_provenance(
+        result.path,
+        {
+            "command": "mvd collect reacher_blind --episodes 2",
+            "policy": "random",
+            "seed": 0,
+            "episodes_added": 2,
+            "version": "test",
+        },
+    )
     return root, result.path
 
 
@@ -85,8 +95,9 @@ def test_push_uploads_the_dataset_folder_with_a_card(dataset, monkeypatch):
             calls["tag"] = kw
 
     monkeypatch.setattr("lerobot.datasets.lerobot_dataset.HfApi", FakeApi)
-    monkeypatch.setattr("huggingface_hub.DatasetCard.push_to_hub",
-                        lambda self, **kw: calls.setdefault("card", (str(self), kw)))
+    monkeypatch.setattr(
+        "huggingface_hub.DatasetCard.push_to_hub", lambda self, **kw: calls.setdefault("card", (str(self), kw))
+    )
     url = hub.push_dataset(path, "alice/blind")
     assert url.endswith("/datasets/alice/blind")
     assert calls["create_repo"]["repo_id"] == "alice/blind"
@@ -94,8 +105,15 @@ def test_push_uploads_the_dataset_folder_with_a_card(dataset, monkeypatch):
     assert upload["folder_path"] == path and upload["repo_type"] == "dataset"
     assert "meta/**" in upload["allow_patterns"] and "videos/**" in upload["allow_patterns"]
     card, _ = calls["card"]
-    for needle in ("reacher_blind", "blind_right", "blind_left", "**Episodes:** 2",
-                   "mvd collect reacher_blind --episodes 2", "view:blind_left", "Multi-View Dreaming"):
+    for needle in (
+        "reacher_blind",
+        "blind_right",
+        "blind_left",
+        "**Episodes:** 2",
+        "mvd collect reacher_blind --episodes 2",
+        "view:blind_left",
+        "Multi-View Dreaming",
+    ):
         assert needle in card, needle
 
 

@@ -48,7 +48,8 @@ def _frame(e: int, t: int, length: int, size, action_dim: int, terminal_rows: di
     terminated = terminal_rows.get(e) == t
     last = t == length - 1
     return {
-        image_key("left"): left, image_key("right"): right,
+        image_key("left"): left,
+        image_key("right"): right,
         "observation.state": np.array([t], np.float32),
         "action": action,
         "next.reward": np.array([1000 * e + t + 0.5], np.float32),
@@ -66,16 +67,25 @@ def _features(size, action_dim: int, video: bool) -> dict:
     return features
 
 
-def make_dataset(path: Path, lengths, *, first_episode: int = 0, size=16, action_dim: int = 2,
-                 video: bool = False, terminal_rows: dict | None = None) -> Path:
+def make_dataset(
+    path: Path,
+    lengths,
+    *,
+    first_episode: int = 0,
+    size=16,
+    action_dim: int = 2,
+    video: bool = False,
+    terminal_rows: dict | None = None,
+) -> Path:
     """Write (or extend, if it exists) a hand-made dataset through lerobot's own API."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     if (path / "meta" / "info.json").is_file():
         ds = LeRobotDataset.resume("hand/made", root=path)
     else:
-        ds = LeRobotDataset.create("hand/made", fps=10, features=_features(size, action_dim, video),
-                                   root=path, use_videos=video)
+        ds = LeRobotDataset.create(
+            "hand/made", fps=10, features=_features(size, action_dim, video), root=path, use_videos=video
+        )
     for i, length in enumerate(lengths):
         e = first_episode + i
         for t in range(length):
@@ -94,8 +104,7 @@ def expected_step(e: int, g: int, action_dim: int = 2) -> tuple[np.ndarray, floa
 
 @pytest.fixture(scope="module")
 def handmade(tmp_path_factory) -> Path:
-    return make_dataset(tmp_path_factory.mktemp("hand") / "made", [12, 7, 20, 3, 5],
-                        terminal_rows={2: 9})
+    return make_dataset(tmp_path_factory.mktemp("hand") / "made", [12, 7, 20, 3, 5], terminal_rows={2: 9})
 
 
 @pytest.fixture(scope="module")
@@ -126,8 +135,15 @@ def pendulum(tmp_path_factory):
     root = tmp_path_factory.mktemp("collected")
     paths = {}
     for video in (False, True):
-        cfg = CollectConfig(task="pendulum_dual", episodes=2, repo_id=f"t/{'video' if video else 'png'}",
-                            root=root, episode_steps=20, video=video, seed=5)
+        cfg = CollectConfig(
+            task="pendulum_dual",
+            episodes=2,
+            repo_id=f"t/{'video' if video else 'png'}",
+            root=root,
+            episode_steps=20,
+            video=video,
+            seed=5,
+        )
         paths[video] = collect(cfg, show_progress=False).path
     return paths
 
@@ -209,8 +225,12 @@ def test_cache_extends_when_collect_appends(pendulum, tmp_path, monkeypatch):
     root = tmp_path / "root"
     shutil.copytree(pendulum[False], root / "t" / "png")
     c = EpisodeCache.load_or_build(root / "t" / "png", progress=False)
-    collect(CollectConfig(task="pendulum_dual", episodes=1, repo_id="t/png", root=root, episode_steps=20,
-                          video=False, seed=5), show_progress=False)
+    collect(
+        CollectConfig(
+            task="pendulum_dual", episodes=1, repo_id="t/png", root=root, episode_steps=20, video=False, seed=5
+        ),
+        show_progress=False,
+    )
     seen = _count_decodes(monkeypatch)
     grown = EpisodeCache.load_or_build(root / "t" / "png", progress=False)
     assert seen == [2] and grown.num_episodes == 3 and grown.directory == c.directory
@@ -246,8 +266,9 @@ def test_images_are_resized_to_the_model_size_and_it_says_so(pendulum, capsys):
     assert "resizing" in err and "64x64 to 32x32" in err
     full = EpisodeCache.load_or_build(pendulum[False], progress=False)
     frame = full.images[3, 1].transpose(1, 2, 0)
-    np.testing.assert_array_equal(c.images[3, 1].transpose(1, 2, 0),
-                                  cv2.resize(frame, (32, 32), interpolation=cv2.INTER_AREA))
+    np.testing.assert_array_equal(
+        c.images[3, 1].transpose(1, 2, 0), cv2.resize(frame, (32, 32), interpolation=cv2.INTER_AREA)
+    )
 
 
 def test_non_square_frames_are_centre_cropped(tmp_path):
@@ -267,7 +288,8 @@ def test_append_episode_reaches_the_sampler_and_is_recognised_once_written(tmp_p
         action=np.stack([f["action"] for f in frames]),
         reward=np.concatenate([f["next.reward"] for f in frames]),
         done=np.concatenate([f["next.done"] for f in frames]),
-        truncated=np.concatenate([f["next.truncated"] for f in frames]))
+        truncated=np.concatenate([f["next.truncated"] for f in frames]),
+    )
     with SequenceSampler(c, batch_size=8, seq_len=6, seed=0, prefetch=2) as sampler:
         assert sampler.num_valid_starts == 3 + 3
         sampler.sample()
@@ -292,9 +314,14 @@ def test_appended_episode_the_dataset_never_got_is_dropped_on_reopen(tmp_path, m
     path = make_dataset(tmp_path / "lost", [8, 8])
     c = EpisodeCache.load_or_build(path, image_size=16, progress=False)
     ep = c.episode(0)
-    record = EpisodeRecord(images={v: ep["images"][:, j].transpose(0, 2, 3, 1) for j, v in enumerate(VIEWS)},
-                           state=np.zeros((8, 1), np.float32), action=ep["action"] + 1, reward=ep["reward"],
-                           done=ep["done"], truncated=ep["truncated"])
+    record = EpisodeRecord(
+        images={v: ep["images"][:, j].transpose(0, 2, 3, 1) for j, v in enumerate(VIEWS)},
+        state=np.zeros((8, 1), np.float32),
+        action=ep["action"] + 1,
+        reward=ep["reward"],
+        done=ep["done"],
+        truncated=ep["truncated"],
+    )
     c.append_episode(record)
     assert c.num_episodes == 3
     make_dataset(path, [8], first_episode=2)  # the dataset got a different third episode
@@ -324,8 +351,11 @@ def test_a_kill_mid_build_never_leaves_a_cache_that_looks_complete(tmp_path):
     finally:
         proc.wait(timeout=30)
     base = cache_mod.sidecar(path, "cache")
-    complete = [d for d in base.iterdir() if d.is_dir() and EpisodeCache._read_manifest(d) is not None
-                and ".building-" not in d.name]
+    complete = [
+        d
+        for d in base.iterdir()
+        if d.is_dir() and EpisodeCache._read_manifest(d) is not None and ".building-" not in d.name
+    ]
     assert complete == []
     c = EpisodeCache.load_or_build(path, image_size=16, progress=False)
     assert c.num_episodes == 6 and c.episode(5)["action"][:, 0].tolist() == [500 + t for t in range(5)]
@@ -418,8 +448,10 @@ def test_sampling_is_seeded_with_or_without_prefetch(handmade_cache):
     for x, y in zip(a, b):
         for key in x:
             assert torch.equal(x[key], y[key])
-    assert not all(torch.equal(x["frame_index"], z["frame_index"]) and
-                   torch.equal(x["episode_index"], z["episode_index"]) for x, z in zip(a, c))
+    assert not all(
+        torch.equal(x["frame_index"], z["frame_index"]) and torch.equal(x["episode_index"], z["episode_index"])
+        for x, z in zip(a, c)
+    )
 
 
 def test_episode_subset_for_held_out_evaluation(handmade_cache):
@@ -475,8 +507,9 @@ def test_episodes_shorter_than_the_sequence(handmade_cache):
 def test_empty_dataset(tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    ds = LeRobotDataset.create("hand/empty", fps=10, features=_features(16, 2, False), root=tmp_path / "empty",
-                               use_videos=False)
+    ds = LeRobotDataset.create(
+        "hand/empty", fps=10, features=_features(16, 2, False), root=tmp_path / "empty", use_videos=False
+    )
     ds.finalize()
     c = EpisodeCache.load_or_build(tmp_path / "empty", image_size=16, progress=False)
     with pytest.raises(UserError, match="empty") as e:
@@ -484,8 +517,9 @@ def test_empty_dataset(tmp_path):
     _one_line(e)
 
 
-@pytest.mark.parametrize("size, match", [(8, "too small"), ((64, 48), "not square"), ("big", "whole number"),
-                                         (0, "too small")])
+@pytest.mark.parametrize(
+    "size, match", [(8, "too small"), ((64, 48), "not square"), ("big", "whole number"), (0, "too small")]
+)
 def test_unusable_image_sizes(handmade, size, match):
     with pytest.raises(UserError, match=match) as e:
         EpisodeCache.load_or_build(handmade, image_size=size, progress=False)
@@ -515,9 +549,13 @@ def test_not_a_dataset_and_offline_hub_id(tmp_path, monkeypatch):
 
 
 def test_bad_sampler_arguments(handmade_cache):
-    for kwargs, match in (({"batch_size": 0}, "batch size"), ({"seq_len": -1}, "sequence length"),
-                          ({"episodes": [99]}, "out of range"), ({"episodes": []}, "empty"),
-                          ({"prefetch": -1}, "prefetch")):
+    for kwargs, match in (
+        ({"batch_size": 0}, "batch size"),
+        ({"seq_len": -1}, "sequence length"),
+        ({"episodes": [99]}, "out of range"),
+        ({"episodes": []}, "empty"),
+        ({"prefetch": -1}, "prefetch"),
+    ):
         args = {"batch_size": 4, "seq_len": 3, **kwargs}
         with pytest.raises(UserError, match=match):
             SequenceSampler(handmade_cache, **args)
@@ -559,7 +597,9 @@ def test_read_only_dataset_folder_asks_for_a_cache_dir(handmade, tmp_path, monke
     shutil.copytree(handmade, ro / "made")
     real_access = os.access
     # a folder we may not write (as root, chmod alone would not stop us)
-    monkeypatch.setattr(os, "access", lambda p, mode: False if ro in (Path(p), *Path(p).parents) else real_access(p, mode))
+    monkeypatch.setattr(
+        os, "access", lambda p, mode: False if ro in (Path(p), *Path(p).parents) else real_access(p, mode)
+    )
     with pytest.raises(UserError, match="cache_dir") as e:
         EpisodeCache.load_or_build(ro / "made", image_size=16, progress=False)
     _one_line(e)

@@ -9,9 +9,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-import mvd_pipeline  # noqa: E402,F401  (sets MUJOCO_GL before mujoco is imported)
 import numpy as np  # noqa: E402
 
+import mvd_pipeline  # noqa: E402,F401  (sets MUJOCO_GL before mujoco is imported)
 from mvd_pipeline.envs import make_env  # noqa: E402
 from mvd_pipeline.policies import make_policy  # noqa: E402
 
@@ -27,8 +27,12 @@ def episode(env, policy, seed: int) -> dict:
         outcome = env.step(actions[-1])
         rise = max(rise, env.expert_state()["cube_pos"][2] - start_z)
         total += outcome.reward
-    return {"actions": np.stack(actions), "rise": float(rise), "success": bool(outcome.info["success"]),
-            "return": total}
+    return {
+        "actions": np.stack(actions),
+        "rise": float(rise),
+        "success": bool(outcome.info["success"]),
+        "return": total,
+    }
 
 
 def main() -> dict:
@@ -39,8 +43,11 @@ def main() -> dict:
     plain = episode(env, make_policy("expert", env, noise=0.0), 7)
     env.close()
     return {
-        "expert_rise": expert["rise"], "expert_success": expert["success"], "expert_return": expert["return"],
-        "random_rise": random["rise"], "random_return": random["return"],
+        "expert_rise": expert["rise"],
+        "expert_success": expert["success"],
+        "expert_return": expert["return"],
+        "random_rise": random["rise"],
+        "random_return": random["return"],
         "noisy_same_seed_same": bool(np.array_equal(a["actions"], b["actions"])),
         "noisy_other_seed_differs": not np.array_equal(a["actions"][:10], c["actions"][:10]),
         "noisy_differs_from_plain": not np.array_equal(a["actions"][:10], plain["actions"][:10]),

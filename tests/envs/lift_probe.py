@@ -13,9 +13,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-import mvd_pipeline  # noqa: E402,F401  (sets MUJOCO_GL before mujoco is imported)
 import numpy as np  # noqa: E402
 
+import mvd_pipeline  # noqa: E402,F401  (sets MUJOCO_GL before mujoco is imported)
 from mvd_pipeline.envs import TASKS, make_env  # noqa: E402
 
 

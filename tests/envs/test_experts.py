@@ -10,13 +10,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import one_line_error as _one_line_error
 
 from mvd_pipeline.data.collect import CollectConfig, collect
 from mvd_pipeline.data.hub import read_provenance
 from mvd_pipeline.envs import make_env
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.policies import check_policy, make_policy
-from conftest import one_line_error as _one_line_error
 
 LIFT_PROBE = Path(__file__).with_name("lift_expert_probe.py")
 SEEDS = (1_000_000, 1_000_001, 1_000_002)
@@ -54,7 +54,7 @@ def test_reacher_expert_reaches_the_target_and_stays(reacher):
         _, random_rewards = _rollout(reacher, make_policy("random", reacher), seed)
         inside = np.flatnonzero(rewards > 0)
         assert inside.size and inside[0] < 20, rewards  # reaches the target within 20 agent steps
-        assert np.all(rewards[inside[0] + 5:] == 2.0)  # and stays inside (2 physics steps x reward 1)
+        assert np.all(rewards[inside[0] + 5 :] == 2.0)  # and stays inside (2 physics steps x reward 1)
         assert rewards.sum() > random_rewards.sum() + 30
 
 
@@ -92,7 +92,7 @@ def test_lift_expert_lifts_the_cube():
     proc = subprocess.run([sys.executable, str(LIFT_PROBE)], capture_output=True, text=True, timeout=300)
     lines = [line for line in proc.stdout.splitlines() if line.startswith("PROBE ")]
     assert proc.returncode == 0 and lines, f"probe failed (rc {proc.returncode}):\n{proc.stderr[-3000:]}"
-    probe = json.loads(lines[-1][len("PROBE "):])
+    probe = json.loads(lines[-1][len("PROBE ") :])
     assert probe["expert_rise"] > 0.03 and probe["expert_success"]  # lifted > 3 cm, held at the end
     assert probe["random_rise"] < 0.03 and probe["expert_return"] > probe["random_return"] + 20
     assert probe["noisy_same_seed_same"] and probe["noisy_other_seed_differs"] and probe["noisy_differs_from_plain"]
@@ -100,6 +100,7 @@ def test_lift_expert_lifts_the_cube():
 
 
 # --- the command line -----------------------------------------------------------------------------
+
 
 def _actions(path: Path) -> np.ndarray:
     import pandas as pd
@@ -109,8 +110,24 @@ def _actions(path: Path) -> np.ndarray:
 
 
 def test_collect_with_the_noisy_expert_records_policy_and_noise(tmp_path, mvd):
-    result = mvd("collect", "pendulum_dual", "--policy", "expert", "--noise", "0.2", "--episodes", "1",
-                 "--episode-steps", "6", "--no-video", "--root", str(tmp_path), "--repo-id", "t/expert", "--quiet")
+    result = mvd(
+        "collect",
+        "pendulum_dual",
+        "--policy",
+        "expert",
+        "--noise",
+        "0.2",
+        "--episodes",
+        "1",
+        "--episode-steps",
+        "6",
+        "--no-video",
+        "--root",
+        str(tmp_path),
+        "--repo-id",
+        "t/expert",
+        "--quiet",
+    )
     assert result.returncode == 0, result.stderr
     run = read_provenance(tmp_path / "t" / "expert")[-1]
     assert run["policy"] == "expert" and run["noise"] == 0.2
@@ -120,13 +137,37 @@ def test_collect_with_the_noisy_expert_records_policy_and_noise(tmp_path, mvd):
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("run")
-    dataset = collect(CollectConfig(task="pendulum_dual", episodes=2, repo_id="t/pend", root=root, episode_steps=20,
-                                    video=False), show_progress=False).path
+    dataset = collect(
+        CollectConfig(task="pendulum_dual", episodes=2, repo_id="t/pend", root=root, episode_steps=20, video=False),
+        show_progress=False,
+    ).path
     run = root / "pre"
-    result = subprocess.run([sys.executable, "-m", "mvd_pipeline.cli", "pretrain", "--dataset", str(dataset),
-                             "--method", "mvdreamingv2", "--steps", "2", "--out", str(run), "--recipe", "smoke",
-                             "--device", "cpu", "--quiet", "--set", "train.eval_every=1000"],
-                            capture_output=True, text=True, stdin=subprocess.DEVNULL)
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "mvd_pipeline.cli",
+            "pretrain",
+            "--dataset",
+            str(dataset),
+            "--method",
+            "mvdreamingv2",
+            "--steps",
+            "2",
+            "--out",
+            str(run),
+            "--recipe",
+            "smoke",
+            "--device",
+            "cpu",
+            "--quiet",
+            "--set",
+            "train.eval_every=1000",
+        ],
+        capture_output=True,
+        text=True,
+        stdin=subprocess.DEVNULL,
+    )
     assert result.returncode == 0, result.stderr
     return run
 
@@ -140,8 +181,10 @@ def test_collect_with_a_trained_checkpoint(tiny_run, tmp_path, mvd):
     actions = _actions(tmp_path / "t" / "a")
     assert actions.shape == (6, 1) and np.all(np.abs(actions) <= 1)
 
-    _one_line_error(mvd("collect", "pendulum_dual", *args, "--views", "beside", "--root", str(tmp_path / "x"),
-                        "--repo-id", "t/c"), "--views above,beside")
+    _one_line_error(
+        mvd("collect", "pendulum_dual", *args, "--views", "beside", "--root", str(tmp_path / "x"), "--repo-id", "t/c"),
+        "--views above,beside",
+    )
     assert not (tmp_path / "x").exists()
 
 
@@ -162,12 +205,15 @@ def test_the_sampling_actor_is_a_function_of_the_episode_seed(tiny_run):
         check_policy(str(tiny_run), "pendulum_dual", ("above", "beside"), 32)
 
 
-@pytest.mark.parametrize("args, needles", [
-    (["--policy", "nope"], ["unknown policy 'nope'", "expert", "random", "run or checkpoint folder"]),
-    (["--policy", "expert", "--noise", "-0.1"], ["--noise", ">= 0"]),
-    (["--policy", "random", "--noise", "0.3"], ["--noise", "random", "--policy expert"]),
-    (["--policy", "{folder}"], ["not an mvd checkpoint"]),
-])
+@pytest.mark.parametrize(
+    "args, needles",
+    [
+        (["--policy", "nope"], ["unknown policy 'nope'", "expert", "random", "run or checkpoint folder"]),
+        (["--policy", "expert", "--noise", "-0.1"], ["--noise", ">= 0"]),
+        (["--policy", "random", "--noise", "0.3"], ["--noise", "random", "--policy expert"]),
+        (["--policy", "{folder}"], ["not an mvd checkpoint"]),
+    ],
+)
 def test_bad_policy_input_is_one_line_and_writes_nothing(tmp_path, mvd, args, needles):
     folder = tmp_path / "not_a_run"
     folder.mkdir()

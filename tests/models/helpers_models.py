@@ -7,7 +7,15 @@ from mvd_pipeline.models import AgentConfig, BehaviorConfig, WorldModelConfig
 
 def tiny_config(**agent_overrides) -> AgentConfig:
     wm = WorldModelConfig(
-        deter=24, hidden=24, stoch=6, classes=4, cnn_depth=4, mlp_units=24, mlp_layers=1, contrastive_dim=12, overshooting=2
+        deter=24,
+        hidden=24,
+        stoch=6,
+        classes=4,
+        cnn_depth=4,
+        mlp_units=24,
+        mlp_layers=1,
+        contrastive_dim=12,
+        overshooting=2,
     )
     bh = BehaviorConfig(horizon=3, mlp_units=24, mlp_layers=1)
     return AgentConfig(world_model=wm, behavior=bh, **agent_overrides)

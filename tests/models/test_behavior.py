@@ -47,8 +47,10 @@ def test_actions_lie_in_unit_box_and_start_at_init_std():
 
 def test_target_critic_copies_every_n_updates():
     ac = ActorCritic(4, 1, BehaviorConfig(mlp_units=8, mlp_layers=1, target_update_every=3))
+
     def differs():
         return any((a != b).any() for a, b in zip(ac.critic.parameters(), ac.target_critic.parameters()))
+
     for step in range(7):
         with torch.no_grad():
             for p in ac.critic.parameters():

@@ -9,9 +9,11 @@ import time
 
 import pytest
 import torch
+from helpers_synthetic import SIZE, circle_batch
 
 from mvd_pipeline.models import METHODS, AgentConfig, BehaviorConfig, Learner, WorldModelConfig, build_agent
-from helpers_synthetic import SIZE, circle_batch
+
+pytestmark = pytest.mark.slow  # hundreds of world-model updates for each of the six methods
 
 B, T = 16, 16
 UPDATES = 300
@@ -19,8 +21,20 @@ HELD_OUT = 8  # sequences; retrieval among 128 steps (many more would hold indis
 
 
 def tiny_learner(method: str, **world_model) -> Learner:
-    sizes = dict(deter=48, hidden=48, stoch=12, classes=8, cnn_depth=8, mlp_units=48, mlp_layers=1,
-                 contrastive_dim=32, overshooting=1, crop_pad=1, lr=2e-3, probe_decoder=False)
+    sizes = dict(
+        deter=48,
+        hidden=48,
+        stoch=12,
+        classes=8,
+        cnn_depth=8,
+        mlp_units=48,
+        mlp_layers=1,
+        contrastive_dim=32,
+        overshooting=1,
+        crop_pad=1,
+        lr=2e-3,
+        probe_decoder=False,
+    )
     wm = WorldModelConfig(**{**sizes, **world_model})
     config = AgentConfig(world_model=wm, behavior=BehaviorConfig(horizon=2, mlp_units=16, mlp_layers=1))
     return Learner(build_agent(method, 2, 1, SIZE, config))

@@ -4,16 +4,17 @@ import math
 
 import pytest
 import torch
-
 from helpers_models import random_batch, tiny_config
+
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.models import METHODS, Learner, build_agent
 
 METHOD_NAMES = list(METHODS)
 
 
-def test_table_has_the_six_methods():
-    assert METHOD_NAMES == ["dreamer", "dreamerv2", "dreaming", "dreamingv2", "mvdreaming", "mvdreamingv2"]
+def test_table_has_the_six_methods_in_the_papers_column_order():
+    assert METHOD_NAMES == ["mvdreaming", "mvdreamingv2", "dreamer", "dreamerv2", "dreaming", "dreamingv2"]
+    assert [name for name, m in METHODS.items() if m.multi_view] == ["mvdreaming", "mvdreamingv2"]
 
 
 def test_unknown_method_lists_the_known_ones():
@@ -32,7 +33,16 @@ def test_shapes_and_a_full_update(method, views):
     learner = Learner(agent)
     batch = random_batch(v=views, mask=views > 1)
     metrics = learner.update(batch)
-    expected = {"kl", "kl_loss", "reward_loss", "model_loss", "decoder_loss", "actor_loss", "critic_loss", "actor_entropy"}
+    expected = {
+        "kl",
+        "kl_loss",
+        "reward_loss",
+        "model_loss",
+        "decoder_loss",
+        "actor_loss",
+        "critic_loss",
+        "actor_entropy",
+    }
     if "dreaming" in method:
         expected |= {"nce", "nce_accuracy", "nce_overshoot"}
     else:
@@ -81,7 +91,9 @@ def test_poe_leaves_a_masked_camera_out(method):
     b = agent.observe(agent.initial_state(2), other, torch.zeros(2, 2), first, mask, sample=False)
     torch.testing.assert_close(a, b)
     with pytest.raises(UserError):
-        agent.observe(agent.initial_state(2), images, torch.zeros(2, 2), first, torch.tensor([[True, False], [False, False]]))
+        agent.observe(
+            agent.initial_state(2), images, torch.zeros(2, 2), first, torch.tensor([[True, False], [False, False]])
+        )
     with pytest.raises(UserError):
         Learner(agent).update(dict(batch, view_mask=torch.zeros(2, 4, 2, dtype=torch.bool)))
 
@@ -144,7 +156,8 @@ def test_checkpoint_state_is_tensors_and_json():
     learner.update(random_batch(v=2, a=3))
     tensors = agent.state_dict()
     assert all(isinstance(t, torch.Tensor) for t in tensors.values())
-    import tempfile, os
+    import os
+    import tempfile
 
     with tempfile.TemporaryDirectory() as d:
         save_file(tensors, os.path.join(d, "agent.safetensors"))
@@ -155,7 +168,9 @@ def test_checkpoint_state_is_tensors_and_json():
 
     config = agent_config_from_dict(description["config"])
     assert config == agent.config
-    again = build_agent(description["method"], description["num_views"], description["action_dim"], description["image_size"], config)
+    again = build_agent(
+        description["method"], description["num_views"], description["action_dim"], description["image_size"], config
+    )
     again.load_state_dict(loaded)
     for name, t in again.state_dict().items():
         torch.testing.assert_close(t, tensors[name])
@@ -199,6 +214,7 @@ def test_view_dropout_mask_is_never_empty_and_respects_missing_cameras():
 def test_detached_decoder_never_rescales_the_model_gradient_when_clipping(method):
     """The picture decoder has its own optimiser and clipping: with a clip that binds, the model's
     clipped gradient is the same with and without the decoder, and both norms are logged."""
+
     def clipped(probe: bool):
         torch.manual_seed(3)
         config = tiny_config()
@@ -207,8 +223,11 @@ def test_detached_decoder_never_rescales_the_model_gradient_when_clipping(method
         learner = Learner(build_agent(method, 2, 2, 16, config))
         torch.manual_seed(7)
         _, metrics = learner.train_world_model(random_batch(v=2))
-        return {n: p.grad.clone() for n, p in learner.agent.world_model.named_parameters()
-                if p.grad is not None and not n.startswith("decoder.")}, metrics
+        return {
+            n: p.grad.clone()
+            for n, p in learner.agent.world_model.named_parameters()
+            if p.grad is not None and not n.startswith("decoder.")
+        }, metrics
 
     with_probe, metrics = clipped(True)
     without, metrics_without = clipped(False)

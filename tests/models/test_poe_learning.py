@@ -11,10 +11,13 @@ Crops are off: a 1-pixel shift of a 16-pixel image is as large as the signal.
 
 import time
 
+import pytest
 import torch
 from helpers_synthetic import SIZE, circle_batch
 
 from mvd_pipeline.models import AgentConfig, BehaviorConfig, Learner, WorldModelConfig, build_agent
+
+pytestmark = pytest.mark.slow  # hundreds of world-model updates
 
 B, T = 16, 16
 
@@ -31,13 +34,26 @@ def filtered(agent, batch, mask):
 def test_multiview_model_learns_a_shared_state():
     torch.manual_seed(0)
     torch.set_num_threads(2)
-    wm = WorldModelConfig(deter=64, hidden=64, stoch=16, cnn_depth=8, mlp_units=32, mlp_layers=1, contrastive_dim=32, overshooting=1, crop_pad=0, lr=1e-3, probe_decoder=False, view_dropout=0.5)
+    wm = WorldModelConfig(
+        deter=64,
+        hidden=64,
+        stoch=16,
+        cnn_depth=8,
+        mlp_units=32,
+        mlp_layers=1,
+        contrastive_dim=32,
+        overshooting=1,
+        crop_pad=0,
+        lr=1e-3,
+        probe_decoder=False,
+        view_dropout=0.5,
+    )
     config = AgentConfig(world_model=wm, behavior=BehaviorConfig(horizon=2, mlp_units=16, mlp_layers=1))
     agent = build_agent("mvdreaming", 2, 1, SIZE, config)
     learner = Learner(agent)
     g = torch.Generator().manual_seed(0)
     t0 = time.time()
-    for step in range(400):
+    for _ in range(400):
         _, metrics = learner.train_world_model(circle_batch(g, B, T))
     train_seconds = time.time() - t0
 
@@ -57,6 +73,9 @@ def test_multiview_model_learns_a_shared_state():
         chance = 1.0 / (B * T)
         entropy = agent.world_model.rssm.latent.entropy
         e1, e2, e12 = (entropy(p).mean().item() for p in (post_1, post_2, post_12))
-    print(f"train {train_seconds:.1f}s nce={metrics['nce'].item():.3f} retrieval={accuracy:.3f} (chance {chance:.4f}) entropy 1:{e1:.2f} 2:{e2:.2f} fused:{e12:.2f}")
+    print(
+        f"train {train_seconds:.1f}s nce={metrics['nce'].item():.3f} retrieval={accuracy:.3f} (chance {chance:.4f})"
+        f" entropy 1:{e1:.2f} 2:{e2:.2f} fused:{e12:.2f}"
+    )
     assert accuracy > 8 * chance
     assert e12 < e1 and e12 < e2

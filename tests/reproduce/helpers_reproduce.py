@@ -25,8 +25,9 @@ class FakeRunner:
         self.interrupt = interrupt
         self.lock = threading.Lock()
 
-    def __call__(self, stage: str, argv: list[str], log: Path, env: dict, stop: threading.Event,
-                 paths: RunPaths) -> int:
+    def __call__(
+        self, stage: str, argv: list[str], log: Path, env: dict, stop: threading.Event, paths: RunPaths
+    ) -> int:
         with self.lock:
             self.calls.append((paths.cell, paths.seed, stage, list(argv)))
         log.parent.mkdir(parents=True, exist_ok=True)
@@ -53,8 +54,14 @@ class FakeRunner:
                 f.writelines(json.dumps(r) + "\n" for r in rows)
         elif stage == "eval":
             out = Path(argv[argv.index("--json") + 1])
-            out.write_text(json.dumps({"task": "t", "results": [
-                {"mean": score, "std": 1.0, "returns": [score - 1, score + 1], "method": "m"}]}))
+            out.write_text(
+                json.dumps(
+                    {
+                        "task": "t",
+                        "results": [{"mean": score, "std": 1.0, "returns": [score - 1, score + 1], "method": "m"}],
+                    }
+                )
+            )
         return 0
 
     def stages_run(self, cell: str | None = None) -> list[tuple[str, int, str]]:

@@ -6,8 +6,16 @@ import math
 
 import pytest
 
-from mvd_pipeline.reproduce.aggregate import (aggregate, curve_over_seeds, eval_curve, mean_std, render_latex,
-                                              render_markdown, table_rows, CellResult)
+from mvd_pipeline.reproduce.aggregate import (
+    CellResult,
+    aggregate,
+    curve_over_seeds,
+    eval_curve,
+    mean_std,
+    render_latex,
+    render_markdown,
+    table_rows,
+)
 from mvd_pipeline.reproduce.cells import load_cells
 from mvd_pipeline.reproduce.layout import RunPaths, write_json_atomic
 
@@ -40,8 +48,10 @@ def test_table_against_hand_computed_values(tmp_path, three_seed_cells):
     _finish(tmp_path, cells["dreamer"], 0, [10.0])
     _finish(tmp_path, cells["dreamer"], 1, [30.0])
     # dreaming: one seed failed, none finished
-    write_json_atomic(RunPaths(tmp_path, cells["dreaming"].name, 0).failed,
-                      {"stage": "pretrain", "returncode": 1, "log": "x.log", "tail": "boom"})
+    write_json_atomic(
+        RunPaths(tmp_path, cells["dreaming"].name, 0).failed,
+        {"stage": "pretrain", "returncode": 1, "log": "x.log", "tail": "boom"},
+    )
     # a run finished under another recipe (stale digest) does not count
     write_json_atomic(RunPaths(tmp_path, cells["dreamerv2"].name, 0).done, {"digest": "old", "mean": 999.0})
 
@@ -62,8 +72,9 @@ def test_table_against_hand_computed_values(tmp_path, three_seed_cells):
     assert cell["paper"] == {"mean": 936.1, "std": 95.9} and cell["per_seed"]["0"]["returns"] == [90.0, 110.0]
     assert cell["curve"]["steps"] == [30, 60] and cell["curve"]["mean"] == pytest.approx([0.0, (90 + 200 + 300) / 3])
     assert summary["cells"][cells["dreamer"].name]["status"] == "partial"
-    assert summary["failed"] == [{"cell": cells["dreaming"].name, "seed": 0, "stage": "pretrain", "returncode": 1,
-                                  "log": "x.log"}]
+    assert summary["failed"] == [
+        {"cell": cells["dreaming"].name, "seed": 0, "stage": "pretrain", "returncode": 1, "log": "x.log"}
+    ]
     assert summary["cells"][cells["dreamerv2"].name]["status"] == "pending"
     assert (tmp_path / "curves_reacher_blind.png").stat().st_size > 1000
     assert json.loads((tmp_path / "summary.json").read_text())["profile"] == "smoke"
@@ -71,9 +82,11 @@ def test_table_against_hand_computed_values(tmp_path, three_seed_cells):
 
 
 def test_ties_are_all_bold():
-    cells = [CellResult("a", "pendulum_dual", "dreamer", 1, scores={0: 5.0}),
-             CellResult("b", "pendulum_dual", "dreaming", 1, scores={0: 5.0}),
-             CellResult("c", "pendulum_dual", "dreamerv2", 1, scores={0: 1.0})]
+    cells = [
+        CellResult("a", "pendulum_dual", "dreamer", 1, scores={0: 5.0}),
+        CellResult("b", "pendulum_dual", "dreaming", 1, scores={0: 5.0}),
+        CellResult("c", "pendulum_dual", "dreamerv2", 1, scores={0: 1.0}),
+    ]
     rows = table_rows(cells)
     row = next(r for r in rows if r["task"] == "pendulum_dual")
     assert row["best_ours"] == ["dreamer", "dreaming"] and row["best_paper"] == ["dreaming"]

@@ -6,8 +6,17 @@ import pytest
 
 from mvd_pipeline.config import find_recipe, load_recipe
 from mvd_pipeline.errors import UserError
-from mvd_pipeline.reproduce.cells import (METHODS, PAPER, ROWS, TABLE_DIR, cell_names, load_cells, profiles,
-                                          resolve_cell, select_cells)
+from mvd_pipeline.reproduce.cells import (
+    METHODS,
+    PAPER,
+    ROWS,
+    TABLE_DIR,
+    cell_names,
+    load_cells,
+    profiles,
+    resolve_cell,
+    select_cells,
+)
 
 
 def test_one_file_per_table1_cell_stating_only_task_and_method():
@@ -53,11 +62,14 @@ def test_table_order_and_cell_selection():
     assert select_cells(["lift_single_*"]) == [f"lift_single_{m}" for m in sorted(METHODS[2:])]
 
 
-@pytest.mark.parametrize("call, needle", [
-    (lambda: load_cells("gpu"), "no profile 'gpu'"),
-    (lambda: select_cells(["nothing_*"]), "matches no cell"),
-    (lambda: resolve_cell("pendulum_dual_nomethod", "smoke"), "no Table 1 cell"),
-])
+@pytest.mark.parametrize(
+    "call, needle",
+    [
+        (lambda: load_cells("gpu"), "no profile 'gpu'"),
+        (lambda: select_cells(["nothing_*"]), "matches no cell"),
+        (lambda: resolve_cell("pendulum_dual_nomethod", "smoke"), "no Table 1 cell"),
+    ],
+)
 def test_bad_input_is_one_line(call, needle):
     with pytest.raises(UserError) as err:
         call()

@@ -30,8 +30,9 @@ def _orchestrator(tmp_path, cells, runner, jobs=2):
 def test_every_run_goes_through_the_four_stages_then_resume_skips_it(tmp_path, cells):
     runner = FakeRunner()
     outcomes = _orchestrator(tmp_path, cells, runner).run()
-    assert sorted((o.cell, o.seed, o.status) for o in outcomes) == sorted((c.name, s, "done") for c in cells
-                                                                           for s in range(2))
+    assert sorted((o.cell, o.seed, o.status) for o in outcomes) == sorted(
+        (c.name, s, "done") for c in cells for s in range(2)
+    )
     for cell in cells:
         for seed in range(2):
             stages = [st for c, s, st in runner.stages_run(cell.name) if s == seed]
@@ -62,9 +63,14 @@ def test_an_interrupted_run_continues_from_its_unfinished_stage(tmp_path, cells)
     second = FakeRunner()
     outcomes = _orchestrator(tmp_path, cells, second, jobs=1).run()
     assert {o.status for o in outcomes} == {"done"}
-    assert second.stages_run() == [(cells[0].name, 0, "finetune"), (cells[0].name, 0, "eval"),
-                                   (cells[0].name, 1, "collect"), (cells[0].name, 1, "pretrain"),
-                                   (cells[0].name, 1, "finetune"), (cells[0].name, 1, "eval")]
+    assert second.stages_run() == [
+        (cells[0].name, 0, "finetune"),
+        (cells[0].name, 0, "eval"),
+        (cells[0].name, 1, "collect"),
+        (cells[0].name, 1, "pretrain"),
+        (cells[0].name, 1, "finetune"),
+        (cells[0].name, 1, "eval"),
+    ]
 
 
 def test_a_failing_cell_is_recorded_and_the_others_finish(tmp_path, cells):
@@ -75,11 +81,18 @@ def test_a_failing_cell_is_recorded_and_the_others_finish(tmp_path, cells):
     assert all(status[(c.name, s)] == ("failed" if c.name == bad else "done") for c in cells for s in range(2))
     assert not [st for c, s, st in runner.stages_run(bad) if st in ("finetune", "eval")]
     failed = json.loads(RunPaths(tmp_path, bad, 0).failed.read_text())
-    assert failed["stage"] == "pretrain" and failed["returncode"] == 1 and "RuntimeError: boom in pretrain" in failed["tail"]
+    assert (
+        failed["stage"] == "pretrain"
+        and failed["returncode"] == 1
+        and "RuntimeError: boom in pretrain" in failed["tail"]
+    )
     assert next(o for o in outcomes if o.cell == bad).message == "RuntimeError: boom in pretrain"
 
     summary = aggregate(tmp_path, cells, "smoke")
-    assert {(f["cell"], f["seed"], f["stage"]) for f in summary["failed"]} == {(bad, 0, "pretrain"), (bad, 1, "pretrain")}
+    assert {(f["cell"], f["seed"], f["stage"]) for f in summary["failed"]} == {
+        (bad, 0, "pretrain"),
+        (bad, 1, "pretrain"),
+    }
     md = (tmp_path / "table1.md").read_text()
     assert "failed" in next(line for line in md.splitlines() if line.startswith("| Pendulum (multi-view) | ours"))
     assert (tmp_path / "reconstruction_pendulum_dual.png").is_file()  # from the MVDreamingV2 run
@@ -87,7 +100,9 @@ def test_a_failing_cell_is_recorded_and_the_others_finish(tmp_path, cells):
 
     retry = FakeRunner()  # the next start retries the failed runs only, from the stage that failed
     _orchestrator(tmp_path, cells, retry).run()
-    assert sorted(retry.stages_run()) == sorted((bad, s, st) for s in range(2) for st in ("pretrain", "finetune", "eval"))
+    assert sorted(retry.stages_run()) == sorted(
+        (bad, s, st) for s in range(2) for st in ("pretrain", "finetune", "eval")
+    )
     assert not RunPaths(tmp_path, bad, 0).failed.exists()
 
 

@@ -17,8 +17,20 @@ CELLS = ["pendulum_dual_mvdreamingv2", "pendulum_dual_dreamer", "reacher_blind_m
 
 
 def _reproduce(results: Path) -> list[str]:
-    return [sys.executable, "-m", "mvd_pipeline.reproduce", "--profile", "smoke", "--jobs", "2",
-            "--results", str(results), "--no-progress", "--cells", *CELLS]
+    return [
+        sys.executable,
+        "-m",
+        "mvd_pipeline.reproduce",
+        "--profile",
+        "smoke",
+        "--jobs",
+        "2",
+        "--results",
+        str(results),
+        "--no-progress",
+        "--cells",
+        *CELLS,
+    ]
 
 
 def _processes_mentioning(text: str) -> list[int]:
@@ -40,8 +52,9 @@ def test_smoke_profile_on_a_2x2_subset_survives_a_kill(tmp_path):
     results = tmp_path / "results"
     env = {**os.environ, "HF_HUB_OFFLINE": "1"}
     log = open(tmp_path / "first.log", "w")
-    first = subprocess.Popen(_reproduce(results), cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT,
-                             stdin=subprocess.DEVNULL)
+    first = subprocess.Popen(
+        _reproduce(results), cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL
+    )
     runs = results / "smoke" / "runs"
     deadline = time.monotonic() + 240
     while not list(runs.glob("*/seed0/done.json")):
@@ -60,8 +73,9 @@ def test_smoke_profile_on_a_2x2_subset_survives_a_kill(tmp_path):
         time.sleep(0.5)
 
     start = time.monotonic()
-    second = subprocess.run(_reproduce(results), cwd=REPO, env=env, capture_output=True, text=True, timeout=300,
-                            stdin=subprocess.DEVNULL)
+    second = subprocess.run(
+        _reproduce(results), cwd=REPO, env=env, capture_output=True, text=True, timeout=300, stdin=subprocess.DEVNULL
+    )
     assert second.returncode == 0, second.stdout[-3000:] + second.stderr[-3000:]
     assert f"{len(finished_before)} of 4 runs already finished: skipped" in second.stderr
     out = results / "smoke"
@@ -79,7 +93,11 @@ def test_smoke_profile_on_a_2x2_subset_survives_a_kill(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert {summary["cells"][c]["status"] for c in CELLS} == {"done"} and summary["failed"] == []
     assert summary["cells"]["pendulum_dual_dreamer"]["curve"]["steps"] == [30, 60, 90]
-    for name in ("curves_pendulum_dual.png", "curves_reacher_blind.png", "reconstruction_pendulum_dual.png",
-                 "reconstruction_reacher_blind.png"):
+    for name in (
+        "curves_pendulum_dual.png",
+        "curves_reacher_blind.png",
+        "reconstruction_pendulum_dual.png",
+        "reconstruction_reacher_blind.png",
+    ):
         assert (out / name).stat().st_size > 5000, name
     print(f"second start: {time.monotonic() - start:.0f} s")

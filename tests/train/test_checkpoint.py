@@ -8,8 +8,13 @@ import torch
 from mvd_pipeline.config import load_recipe
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.models import Learner, build_agent
-from mvd_pipeline.train.checkpoint import (latest_checkpoint, list_checkpoints, load_checkpoint,
-                                           restore_learner, save_checkpoint)
+from mvd_pipeline.train.checkpoint import (
+    latest_checkpoint,
+    list_checkpoints,
+    load_checkpoint,
+    restore_learner,
+    save_checkpoint,
+)
 
 
 def _learner(method="mvdreamingv2", seed=0):
@@ -19,9 +24,12 @@ def _learner(method="mvdreamingv2", seed=0):
 
 def _batch(b=2, t=6):
     g = torch.Generator().manual_seed(1)
-    return {"images": torch.randint(0, 255, (b, t, 2, 3, 64, 64), dtype=torch.uint8, generator=g),
-            "action": torch.rand(b, t, 1, generator=g) * 2 - 1, "reward": torch.rand(b, t, generator=g),
-            "is_first": torch.zeros(b, t, dtype=torch.bool)}
+    return {
+        "images": torch.randint(0, 255, (b, t, 2, 3, 64, 64), dtype=torch.uint8, generator=g),
+        "action": torch.rand(b, t, 1, generator=g) * 2 - 1,
+        "reward": torch.rand(b, t, generator=g),
+        "is_first": torch.zeros(b, t, dtype=torch.bool),
+    }
 
 
 def test_round_trip_restores_weights_optimiser_and_rng(tmp_path):

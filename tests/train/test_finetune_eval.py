@@ -10,22 +10,45 @@ import pytest
 from mvd_pipeline.data.collect import CollectConfig, collect
 from mvd_pipeline.train.checkpoint import load_checkpoint
 
+pytestmark = pytest.mark.slow  # end to end through simulators and training
+
 SMOKE = ["--recipe", "smoke", "--device", "cpu", "--quiet"]
 STEPS = 30
 
 
 @pytest.fixture(scope="module")
-def pretrained(tmp_path_factory, ) -> tuple[Path, Path]:
+def pretrained(
+    tmp_path_factory,
+) -> tuple[Path, Path]:
     import subprocess
     import sys
 
     root = tmp_path_factory.mktemp("ft")
-    dataset = collect(CollectConfig(task="pendulum_dual", episodes=3, repo_id="t/pend", root=root,
-                                    episode_steps=STEPS), show_progress=False).path
+    dataset = collect(
+        CollectConfig(task="pendulum_dual", episodes=3, repo_id="t/pend", root=root, episode_steps=STEPS),
+        show_progress=False,
+    ).path
     run = root / "pre"
-    result = subprocess.run([sys.executable, "-m", "mvd_pipeline.cli", "pretrain", "--dataset", str(dataset),
-                             "--method", "mvdreamingv2", "--steps", "6", "--out", str(run), *SMOKE],
-                            capture_output=True, text=True, stdin=subprocess.DEVNULL)
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "mvd_pipeline.cli",
+            "pretrain",
+            "--dataset",
+            str(dataset),
+            "--method",
+            "mvdreamingv2",
+            "--steps",
+            "6",
+            "--out",
+            str(run),
+            *SMOKE,
+        ],
+        capture_output=True,
+        text=True,
+        stdin=subprocess.DEVNULL,
+    )
     assert result.returncode == 0, result.stderr
     return dataset, run
 
@@ -41,8 +64,19 @@ def test_finetune_appends_episodes_resumes_and_eval_writes_json_and_video(pretra
     dataset = tmp_path / "t" / "pend"
     shutil.copytree(dataset_src, dataset)
     out = tmp_path / "ft"
-    args = ["--task", "pendulum_dual", "--dataset", str(dataset), "--out", str(out), "--episode-steps", str(STEPS),
-            "--set", "finetune.train_every=10", *SMOKE]
+    args = [
+        "--task",
+        "pendulum_dual",
+        "--dataset",
+        str(dataset),
+        "--out",
+        str(out),
+        "--episode-steps",
+        str(STEPS),
+        "--set",
+        "finetune.train_every=10",
+        *SMOKE,
+    ]
     first = mvd("finetune", "--from", str(run), "--env-steps", str(2 * STEPS), *args)
     assert first.returncode == 0, first.stderr
     grown = _load(dataset)
@@ -62,8 +96,18 @@ def test_finetune_appends_episodes_resumes_and_eval_writes_json_and_video(pretra
     assert [r["step"] for r in evals if r["split"] == "eval"][-1] == 3 * STEPS
 
     video = tmp_path / "eval.mp4"
-    result = mvd("eval", str(out), "--task", "pendulum_dual", "--episodes", "2", "--episode-steps", str(STEPS),
-                 "--video", str(video))
+    result = mvd(
+        "eval",
+        str(out),
+        "--task",
+        "pendulum_dual",
+        "--episodes",
+        "2",
+        "--episode-steps",
+        str(STEPS),
+        "--video",
+        str(video),
+    )
     assert result.returncode == 0, result.stderr
     summary = json.loads((out / "eval" / "pendulum_dual-all.json").read_text())["results"][0]
     assert summary["episodes"] == 2 and len(summary["returns"]) == 2
@@ -78,12 +122,35 @@ def test_finetune_appends_episodes_resumes_and_eval_writes_json_and_video(pretra
 
 def test_eval_with_one_camera_and_drop_each_view(pretrained, mvd, tmp_path):
     _, run = pretrained
-    result = mvd("eval", str(run), "--task", "pendulum_dual", "--episodes", "1", "--episode-steps", "10",
-                 "--views", "beside", "--json", str(tmp_path / "one.json"))
+    result = mvd(
+        "eval",
+        str(run),
+        "--task",
+        "pendulum_dual",
+        "--episodes",
+        "1",
+        "--episode-steps",
+        "10",
+        "--views",
+        "beside",
+        "--json",
+        str(tmp_path / "one.json"),
+    )
     assert result.returncode == 0, result.stderr
     assert json.loads((tmp_path / "one.json").read_text())["results"][0]["present"] == ["beside"]
-    both = mvd("eval", str(run), "--task", "pendulum_dual", "--episodes", "1", "--episode-steps", "10",
-               "--drop-each-view", "--json", str(tmp_path / "drop.json"))
+    both = mvd(
+        "eval",
+        str(run),
+        "--task",
+        "pendulum_dual",
+        "--episodes",
+        "1",
+        "--episode-steps",
+        "10",
+        "--drop-each-view",
+        "--json",
+        str(tmp_path / "drop.json"),
+    )
     assert both.returncode == 0, both.stderr
     presents = [r["present"] for r in json.loads((tmp_path / "drop.json").read_text())["results"]]
     assert presents == [["above", "beside"], ["beside"], ["above"]]
@@ -95,10 +162,36 @@ def test_bad_inputs(pretrained, mvd, tmp_path):
         (["eval", str(run), "--task", "reacher_blind"], "no camera"),
         (["eval", str(tmp_path), "--task", "pendulum_dual"], "not an mvd checkpoint"),
         (["eval", str(run), "--task", "pendulum_dual", "--views", "front"], "--views"),
-        (["finetune", "--task", "reacher_blind", "--from", str(run), "--dataset", str(tmp_path / "t" / "x"),
-          "--out", str(tmp_path / "o"), *SMOKE], "no camera"),
-        (["finetune", "--task", "pendulum_dual", "--from", str(tmp_path), "--dataset", str(dataset),
-          "--out", str(tmp_path / "o"), *SMOKE], "not an mvd checkpoint"),
+        (
+            [
+                "finetune",
+                "--task",
+                "reacher_blind",
+                "--from",
+                str(run),
+                "--dataset",
+                str(tmp_path / "t" / "x"),
+                "--out",
+                str(tmp_path / "o"),
+                *SMOKE,
+            ],
+            "no camera",
+        ),
+        (
+            [
+                "finetune",
+                "--task",
+                "pendulum_dual",
+                "--from",
+                str(tmp_path),
+                "--dataset",
+                str(dataset),
+                "--out",
+                str(tmp_path / "o"),
+                *SMOKE,
+            ],
+            "not an mvd checkpoint",
+        ),
     ):
         result = mvd(*args)
         assert result.returncode == 2, (args, result.stderr[-2000:])
@@ -112,8 +205,24 @@ def test_a_time_limit_stops_at_the_first_episode_end(pretrained, tmp_path, mvd):
     dataset = tmp_path / "t" / "pend"
     shutil.copytree(dataset_src, dataset)
     out = tmp_path / "ft"
-    result = mvd("finetune", "--from", str(run), "--task", "pendulum_dual", "--dataset", str(dataset), "--out", str(out),
-                 "--episode-steps", str(STEPS), "--env-steps", "100000", "--set", "finetune.max_minutes=0.0001", *SMOKE)
+    result = mvd(
+        "finetune",
+        "--from",
+        str(run),
+        "--task",
+        "pendulum_dual",
+        "--dataset",
+        str(dataset),
+        "--out",
+        str(out),
+        "--episode-steps",
+        str(STEPS),
+        "--env-steps",
+        "100000",
+        "--set",
+        "finetune.max_minutes=0.0001",
+        *SMOKE,
+    )
     assert result.returncode == 0, result.stderr
     assert "time limit" in result.stderr
     assert load_checkpoint(out).state["counters"]["env_steps"] == STEPS
@@ -126,8 +235,20 @@ def test_eval_plays_baselines_on_the_same_seeds(pretrained, mvd, tmp_path):
     from mvd_pipeline.train.evaluate import EVAL_SEED
 
     _, run = pretrained
-    result = mvd("eval", str(run), "--task", "pendulum_dual", "--episodes", "2", "--episode-steps", "40",
-                 "--baselines", "random,expert", "--json", str(tmp_path / "b.json"))
+    result = mvd(
+        "eval",
+        str(run),
+        "--task",
+        "pendulum_dual",
+        "--episodes",
+        "2",
+        "--episode-steps",
+        "40",
+        "--baselines",
+        "random,expert",
+        "--json",
+        str(tmp_path / "b.json"),
+    )
     assert result.returncode == 0, result.stderr
     baselines = json.loads((tmp_path / "b.json").read_text())["baselines"]
     assert set(baselines) == {"random", "expert"} and len(baselines["random"]["returns"]) == 2

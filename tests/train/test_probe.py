@@ -12,8 +12,14 @@ import torch
 from mvd_pipeline.config import load_recipe
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.models import build_agent
-from mvd_pipeline.train.probe import (cross_validated_r2, episode_features, fit_and_score, format_table,
-                                      r2_by_group, view_subsets)
+from mvd_pipeline.train.probe import (
+    cross_validated_r2,
+    episode_features,
+    fit_and_score,
+    format_table,
+    r2_by_group,
+    view_subsets,
+)
 
 VIEWS = ["a", "b"]
 
@@ -32,10 +38,15 @@ def _square_episodes(n: int, length: int, seed: int = 0) -> list[dict]:
         images = np.zeros((length, 2, 3, 64, 64), np.uint8)
         for t, p in enumerate(pos):
             c = int(round(p * 52)) + 6
-            images[t, 0, :, 26:38, c - 6:c + 6] = 255
+            images[t, 0, :, 26:38, c - 6 : c + 6] = 255
         images[:, 1] = rng.integers(0, 256, (length, 3, 64, 64), dtype=np.uint8)
-        out.append({"images": images, "action": rng.uniform(-1, 1, (length, 1)).astype(np.float32),
-                    "state": pos[:, None].astype(np.float32)})
+        out.append(
+            {
+                "images": images,
+                "action": rng.uniform(-1, 1, (length, 1)).astype(np.float32),
+                "state": pos[:, None].astype(np.float32),
+            }
+        )
     return out
 
 
@@ -117,8 +128,9 @@ def test_the_camera_that_shows_the_state_probes_it_better(method):
     eps = _square_episodes(8, 40)
     feats = episode_features(_agent(method), eps, VIEWS, view_subsets(VIEWS))
     states = [e["state"] for e in eps]
-    r2 = {name: fit_and_score(f[:6], states[:6], f[6:], states[6:], [("pos", 1)])[0]["pos"]
-          for name, f in feats.items()}
+    r2 = {
+        name: fit_and_score(f[:6], states[:6], f[6:], states[6:], [("pos", 1)])[0]["pos"] for name, f in feats.items()
+    }
     assert r2["a only"] > 0.6, r2
     assert r2["b only"] < 0.1, r2
     assert r2["a only"] > r2["b only"] + 0.5
@@ -134,10 +146,13 @@ def tiny(tmp_path_factory) -> tuple[Path, Path]:
     from mvd_pipeline.train.pretrain import pretrain
 
     root = tmp_path_factory.mktemp("probe")
-    dataset = collect(CollectConfig(task="pendulum_dual", episodes=4, repo_id="t/pend", root=root, episode_steps=20,
-                                    video=False), show_progress=False).path
-    recipe = load_recipe("smoke", ["train.steps=4", "train.eval_every=2", "train.log_every=2",
-                                   "train.device='cpu'", "train.seq_len=8"])
+    dataset = collect(
+        CollectConfig(task="pendulum_dual", episodes=4, repo_id="t/pend", root=root, episode_steps=20, video=False),
+        show_progress=False,
+    ).path
+    recipe = load_recipe(
+        "smoke", ["train.steps=4", "train.eval_every=2", "train.log_every=2", "train.device='cpu'", "train.seq_len=8"]
+    )
     pretrain(dataset, recipe, root / "run", show_progress=False)
     return dataset, root / "run"
 
@@ -153,8 +168,14 @@ def test_pretrain_logs_the_probe_in_its_held_out_metrics(tiny):
     rows = [json.loads(line) for line in (tiny[1] / "metrics.jsonl").read_text().splitlines()]
     evals = [r for r in rows if r["split"] == "eval"]
     assert [r["step"] for r in evals] == [2, 4]
-    keys = {"probe_r2/orientation", "probe_r2/velocity", "probe_r2/mean", "probe_r2/above/orientation",
-            "probe_r2/beside/velocity", "probe_seconds"}
+    keys = {
+        "probe_r2/orientation",
+        "probe_r2/velocity",
+        "probe_r2/mean",
+        "probe_r2/above/orientation",
+        "probe_r2/beside/velocity",
+        "probe_seconds",
+    }
     assert keys <= set(evals[-1])
     assert all(isinstance(evals[-1][k], float) for k in keys)
 
@@ -166,7 +187,7 @@ def test_mvd_probe_prints_the_table_and_writes_json_and_png(tiny, mvd, tmp_path)
     lines = result.stdout.splitlines()
     header = next(i for i, line in enumerate(lines) if line.startswith("view subset"))
     assert lines[header].split()[2:] == ["orientation", "velocity", "mean"]
-    assert [line.split()[0] for line in lines[header + 1:header + 4]] == ["all", "above", "beside"]
+    assert [line.split()[0] for line in lines[header + 1 : header + 4]] == ["all", "above", "beside"]
     summary = json.loads((run / "probe" / "pend.json").read_text())
     assert [r["subset"] for r in summary["subsets"]] == ["all", "above only", "beside only"]
     assert summary["groups"] == [{"name": "orientation", "size": 2}, {"name": "velocity", "size": 1}]
@@ -181,8 +202,19 @@ def test_mvd_probe_prints_the_table_and_writes_json_and_png(tiny, mvd, tmp_path)
     last = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()][-1]
     assert summary["subsets"][0]["r2"]["orientation"] == pytest.approx(last["probe_r2/orientation"], abs=1e-6)
 
-    other = mvd("probe", str(run), "--dataset", str(dataset), "--episodes", "3", "--quiet",
-                "--json", str(tmp_path / "p.json"), "--plot", str(tmp_path / "p.png"))
+    other = mvd(
+        "probe",
+        str(run),
+        "--dataset",
+        str(dataset),
+        "--episodes",
+        "3",
+        "--quiet",
+        "--json",
+        str(tmp_path / "p.json"),
+        "--plot",
+        str(tmp_path / "p.png"),
+    )
     assert other.returncode == 0, other.stderr
     split = json.loads((tmp_path / "p.json").read_text())["split"]
     assert len(split["fit_episodes"]) + len(split["score_episodes"]) == 3 and (tmp_path / "p.png").is_file()

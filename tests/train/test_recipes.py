@@ -26,12 +26,15 @@ def test_round_trip_through_a_dict():
     assert Recipe.from_dict(recipe.to_dict()) == recipe
 
 
-@pytest.mark.parametrize("override, needle", [
-    ("world_model.dter=3", "unknown recipe key world_model.dter"),
-    ("trian.steps=3", "unknown recipe section 'trian'"),
-    ("train.steps=many", "should be of type int"),
-    ("steps=3", "section.key=value"),
-])
+@pytest.mark.parametrize(
+    "override, needle",
+    [
+        ("world_model.dter=3", "unknown recipe key world_model.dter"),
+        ("trian.steps=3", "unknown recipe section 'trian'"),
+        ("train.steps=many", "should be of type int"),
+        ("steps=3", "section.key=value"),
+    ],
+)
 def test_bad_overrides_are_one_line(override, needle):
     with pytest.raises(UserError) as err:
         load_recipe("smoke", [override])
