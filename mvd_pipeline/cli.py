@@ -315,8 +315,9 @@ def evaluate(
     """Evaluate a trained agent: mean +- std return, a JSON summary, a video, missing-camera study."""
     import numpy as np
 
+    from mvd_pipeline.atomic import write_json_atomic
     from mvd_pipeline.policies import POLICIES
-    from mvd_pipeline.train.evaluate import baseline_returns, write_json_atomic
+    from mvd_pipeline.train.evaluate import baseline_returns
     from mvd_pipeline.train.evaluate import evaluate as run_eval
 
     present = views.split(",") if views else None

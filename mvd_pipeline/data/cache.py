@@ -52,6 +52,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mvd_pipeline.atomic import write_text_atomic
 from mvd_pipeline.data.features import ACTION, DONE, REWARD, TRUNCATED, image_key, views_of
 from mvd_pipeline.data.writer import check_metadata, is_lerobot_dataset, read_info, sidecar
 from mvd_pipeline.errors import UserError
@@ -525,12 +526,7 @@ def _locked(root: Path):
 
 
 def _write_manifest(directory: Path, manifest: dict) -> None:
-    tmp = directory / "manifest.json.tmp"
-    with open(tmp, "w") as f:
-        json.dump(manifest, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, directory / "manifest.json")
+    write_text_atomic(directory / "manifest.json", json.dumps(manifest))
 
 
 def _rmtree(path: Path) -> None:

@@ -11,6 +11,7 @@ import json
 import os
 from pathlib import Path
 
+from mvd_pipeline.atomic import write_json_atomic
 from mvd_pipeline.data.features import views_of
 from mvd_pipeline.data.writer import check_metadata, is_lerobot_dataset, read_info, sidecar, spool_dir, spooled_files
 from mvd_pipeline.errors import UserError
@@ -40,10 +41,7 @@ def read_provenance(path: Path) -> list[dict]:
 
 def append_provenance(path: Path, entry: dict) -> None:
     """Add one collection run to the dataset's log (atomic rewrite of a small JSON file)."""
-    runs = read_provenance(path) + [entry]
-    tmp = path / (PROVENANCE + ".tmp")
-    tmp.write_text(json.dumps(runs, indent=2))
-    os.replace(tmp, path / PROVENANCE)
+    write_json_atomic(path / PROVENANCE, read_provenance(path) + [entry])
 
 
 def dataset_card_text(path: Path) -> str:

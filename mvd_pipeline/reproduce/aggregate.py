@@ -14,8 +14,10 @@ from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 
+from mvd_pipeline.atomic import save_figure_atomic, write_json_atomic, write_text_atomic
 from mvd_pipeline.reproduce.cells import METHOD_LABELS, METHODS, MULTI_VIEW_METHODS, PAPER, ROWS, Cell, table_order
-from mvd_pipeline.reproduce.layout import RunPaths, read_json, save_figure_atomic, write_json_atomic, write_text_atomic
+from mvd_pipeline.reproduce.layout import RunPaths, read_json
+from mvd_pipeline.train.metrics_log import read_metrics
 
 PAPER_CITATION = "Kinose et al. 2022, Multi-View Dreaming, Table 1"
 
@@ -71,22 +73,6 @@ def eval_curve(rows: list[dict]) -> list[tuple[int, float]]:
     return points
 
 
-def _read_jsonl(path: Path) -> list[dict]:
-    import json
-
-    rows = []
-    try:
-        text = path.read_text()
-    except OSError:
-        return rows
-    for line in text.splitlines():
-        try:
-            rows.append(json.loads(line))
-        except ValueError:  # a line cut by a kill
-            continue
-    return rows
-
-
 def collect_results(results: Path, cells: list[Cell]) -> list[CellResult]:
     out = []
     for cell in cells:
@@ -102,7 +88,7 @@ def collect_results(results: Path, cells: list[Cell]) -> list[CellResult]:
                 if failed:
                     res.failed[seed] = failed
             if seed in res.scores:  # finished runs only: a curve still growing would bias the mean
-                curve = eval_curve(_read_jsonl(paths.finetune / "metrics.jsonl"))
+                curve = eval_curve(read_metrics(paths.finetune))
                 if curve:
                     res.curves[seed] = curve
         out.append(res)
@@ -328,7 +314,7 @@ def plot_curves(results: list[CellResult], task: str, path: Path, profile: str) 
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    save_figure_atomic(fig, path)
+    save_figure_atomic(fig, path, dpi=120)
     plt.close(fig)
     return path
 

@@ -34,9 +34,10 @@ from pathlib import Path
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
+from mvd_pipeline.atomic import write_json_atomic, write_text_atomic
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.reproduce.cells import Cell
-from mvd_pipeline.reproduce.layout import STAGES, RunPaths, read_json, write_json_atomic, write_text_atomic
+from mvd_pipeline.reproduce.layout import STAGES, RunPaths, read_json
 
 console = Console(stderr=True)
 LOG_TAIL_LINES = 40

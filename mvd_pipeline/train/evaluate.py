@@ -8,13 +8,12 @@ view left out in turn: the robustness study no published Multi-View Dreaming sys
 
 from __future__ import annotations
 
-import json
-import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from mvd_pipeline.atomic import replacing
 from mvd_pipeline.envs import get_task_spec, make_env
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.rollout import play_episode
@@ -61,22 +60,12 @@ def check_task_views(task: str, views: list[str]) -> None:
         )
 
 
-def write_json_atomic(path: Path, data) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(data, indent=2))
-    os.replace(tmp, path)
-    return path
-
-
 def write_video(path: Path, frames: list[np.ndarray], fps: int) -> Path:
     """H.264 mp4 (yuv420p, playable everywhere) through PyAV; written to a temp name, then renamed."""
     import av
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
     height, width = frames[0].shape[:2]
-    with av.open(str(tmp), mode="w") as container:
+    with replacing(path) as tmp, av.open(str(tmp), mode="w") as container:
         stream = container.add_stream("libx264", rate=fps)
         stream.width, stream.height, stream.pix_fmt = width, height, "yuv420p"
         stream.options = {"crf": "18"}
@@ -85,7 +74,6 @@ def write_video(path: Path, frames: list[np.ndarray], fps: int) -> Path:
                 container.mux(packet)
         for packet in stream.encode():
             container.mux(packet)
-    os.replace(tmp, path)
     return path
 
 

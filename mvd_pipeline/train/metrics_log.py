@@ -44,8 +44,16 @@ class MetricsLog:
 
 
 def read_metrics(run_dir: Path, split: str | None = None) -> list[dict]:
-    path = Path(run_dir) / "metrics.jsonl"
-    if not path.is_file():
+    """The rows of a run's metrics.jsonl (of one split, or all), in file order; [] before the first. A
+    line cut short by a kill is skipped."""
+    try:
+        text = (Path(run_dir) / "metrics.jsonl").read_text()
+    except OSError:
         return []
-    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    rows = []
+    for line in text.splitlines():
+        try:
+            rows.append(json.loads(line))
+        except ValueError:
+            continue
     return [r for r in rows if split is None or r.get("split") == split]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from mvd_pipeline.atomic import save_figure_atomic
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.train.metrics_log import read_metrics
 
@@ -51,9 +52,4 @@ def plot_run(run_dir: Path, out: Path | None = None) -> Path:
         ax.axis("off")
     fig.suptitle(str(run_dir), fontsize=9)
     fig.tight_layout()
-    out = Path(out) if out else Path(run_dir) / "curves.png"
-    tmp = out.with_name(out.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    tmp.replace(out)
-    return out
+    return save_figure_atomic(fig, Path(out) if out else Path(run_dir) / "curves.png")

@@ -40,6 +40,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from mvd_pipeline.atomic import save_figure_atomic
 from mvd_pipeline.errors import UserError
 
 RIDGE_C = tuple(10.0**k for k in range(-5, 4))  # alpha = c * (fit steps), searched
@@ -525,13 +526,7 @@ def write_plot(path: Path, rows: list[dict], groups: Groups, title: str) -> Path
     ax.grid(axis="y", alpha=0.3)
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), title="cameras", title_fontsize=7)
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    os.replace(tmp, path)
-    return path
+    return save_figure_atomic(fig, path)
 
 
 def _count(n: int, noun: str) -> str:
@@ -619,11 +614,11 @@ def probe_run(
 ) -> ProbeReport:
     """`mvd probe`: every check first (one-line UserError, nothing written), then the probe, then the
     JSON and PNG (each written to a temp name and renamed)."""
+    from mvd_pipeline.atomic import write_json_atomic
     from mvd_pipeline.data.cache import EpisodeCache, open_dataset
     from mvd_pipeline.data.features import STATE, views_of
     from mvd_pipeline.data.writer import read_info
     from mvd_pipeline.train.checkpoint import agent_from_checkpoint, load_checkpoint
-    from mvd_pipeline.train.evaluate import write_json_atomic
 
     if episodes is not None and episodes < MIN_EPISODES:
         raise UserError(f"--episodes must be at least {MIN_EPISODES} (fit on some, score on others), not {episodes}")

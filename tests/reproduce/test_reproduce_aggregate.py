@@ -6,6 +6,7 @@ import math
 
 import pytest
 
+from mvd_pipeline.atomic import write_json_atomic
 from mvd_pipeline.reproduce.aggregate import (
     CellResult,
     aggregate,
@@ -17,7 +18,7 @@ from mvd_pipeline.reproduce.aggregate import (
     table_rows,
 )
 from mvd_pipeline.reproduce.cells import load_cells
-from mvd_pipeline.reproduce.layout import RunPaths, write_json_atomic
+from mvd_pipeline.reproduce.layout import RunPaths
 
 
 def test_mean_std_by_hand():
