@@ -91,4 +91,4 @@ JOBS ?= 1
 CELLS ?=
 .PHONY: reproduce
 reproduce: $(STAMP)
-	$(PY) -m mvd_pipeline.reproduce --profile $(PROFILE) --jobs $(JOBS) $(if $(CELLS),--cells '$(CELLS)')
+	$(VENV)/bin/mvd reproduce --profile $(PROFILE) --jobs $(JOBS) $(if $(CELLS),--cells '$(CELLS)')

@@ -436,6 +436,17 @@ def tasks():
         )
 
 
+@app.command(
+    context_settings={"allow_extra_args": True, "ignore_unknown_options": True, "help_option_names": []},
+    add_help_option=False,
+)
+def reproduce(ctx: typer.Context):
+    """Run Table 1's cells under a profile and write its tables and figures (`mvd reproduce --help`)."""
+    from mvd_pipeline.reproduce.__main__ import main as run_reproduce
+
+    raise typer.Exit(code=run_reproduce(list(ctx.args)))  # its own parser reads each option once
+
+
 def main() -> None:  # pragma: no cover - console entry
     app()
 

@@ -1,4 +1,4 @@
-"""`python -m mvd_pipeline.reproduce --profile smoke --jobs 2 [--cells 'pendulum_dual_*' ...]`
+"""`mvd reproduce --profile smoke --jobs 2 [--cells 'pendulum_dual_*' ...]` (or `python -m mvd_pipeline.reproduce`)
 
 Runs every Table 1 cell (recipes/table1/*.toml) under a profile (recipes/table1/profiles/*.toml) and
 writes results/<profile>/{table1.md, table1.tex, curves_<task>.png, reconstruction_<task>.png,
@@ -20,7 +20,7 @@ from mvd_pipeline.signals import interrupted_exit_code, stop_on_sigterm
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="python -m mvd_pipeline.reproduce",
+        prog="mvd reproduce",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )

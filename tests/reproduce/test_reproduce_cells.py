@@ -3,6 +3,7 @@
 import tomllib
 
 import pytest
+from conftest import one_line_error
 
 from mvd_pipeline.config import find_recipe, load_recipe
 from mvd_pipeline.errors import UserError
@@ -84,3 +85,11 @@ def test_entry_point_lists_cells_and_rejects_bad_input(capsys):
     assert len(listed) == 6 and all("task=lift" in line and "env_steps=90" in line for line in listed)
     assert main(["--profile", "gpu"]) == 2 and "error: no profile 'gpu'" in capsys.readouterr().err
     assert main(["--profile", "smoke", "--jobs", "0"]) == 2
+
+
+def test_reproduce_is_a_command_of_the_main_cli(mvd):
+    listed = mvd("reproduce", "--profile", "smoke", "--list", "--cells", "lift_dreamer")
+    assert listed.returncode == 0, listed.stderr
+    assert listed.stdout.splitlines()[0].startswith("lift_dreamer ") and "task=lift" in listed.stdout
+    assert "--aggregate-only" in mvd("reproduce", "--help").stdout  # its own options, parsed by it
+    one_line_error(mvd("reproduce", "--profile", "gpu"), "no profile 'gpu'")
