@@ -1,7 +1,8 @@
 """Table 1 as data: its rows, columns and the paper's numbers; the cell recipes and the profiles.
 
 A *cell* is one file `recipes/table1/TASK_METHOD.toml` (it extends `table1/base`). A *profile* is one
-layer `recipes/table1/profiles/PROFILE.toml` applied on top of every cell (no `extends`). Besides the
+layer `recipes/table1/profiles/PROFILE.toml` applied on top of every cell (it may `extends` a size recipe
+such as `smoke`; its chain is merged into the one layer). Besides the
 stage sections ([train], [finetune], [agent], [world_model], [behavior], `method`) the chain may set
 a `[reproduce]` section, read only by the orchestrator:
 
@@ -26,11 +27,10 @@ import json
 import math
 import os
 import tempfile
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from mvd_pipeline.config import RECIPE_DIR, Recipe, _read_recipe_file, load_recipe
+from mvd_pipeline.config import RECIPE_DIR, Recipe, _read_recipe_file, flat_recipe, load_recipe
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.models.methods import METHODS as METHOD_TABLE
 
@@ -174,6 +174,21 @@ def _profile_path(profile: str) -> Path:
     return path
 
 
+def _profile_layer(path: Path) -> dict:
+    """The profile as one layer of sections: its own, over those of the recipes it `extends` (e.g. the
+    sizes of recipes/smoke.toml, written there once). A cell's method and task stay the cell's."""
+    try:
+        chain = _read_recipe_file(path)
+    except UserError as e:
+        raise UserError(f"profile {path}: {e}") from None
+    if "method" in chain[-1][1]:
+        raise UserError(f"profile {path} sets method; the method is the cell's (recipes/table1/TASK_METHOD.toml)")
+    layer: dict = {}
+    for _, data in chain:
+        _merge(layer, {k: copy.deepcopy(v) for k, v in data.items() if k not in ("extends", "method")})
+    return layer
+
+
 def resolve_cell(name: str, profile: str) -> Cell:
     path = TABLE_DIR / f"{name}.toml"
     if not path.is_file():
@@ -181,14 +196,7 @@ def resolve_cell(name: str, profile: str) -> Cell:
     merged: dict = {}
     for _, data in _read_recipe_file(path):
         _merge(merged, copy.deepcopy(data))
-    profile_path = _profile_path(profile)
-    try:
-        layer = tomllib.loads(profile_path.read_text())
-    except tomllib.TOMLDecodeError as e:
-        raise UserError(f"profile {profile_path} is not valid TOML: {e}") from None
-    if "extends" in layer:
-        raise UserError(f"profile {profile_path} must not use `extends`: it is one layer applied on top of each cell")
-    _merge(merged, layer)
+    _merge(merged, _profile_layer(_profile_path(profile)))
 
     repro = {**REPRODUCE_DEFAULTS, **merged.pop("reproduce", {})}
     for key, value in repro.items():
@@ -214,9 +222,11 @@ def resolve_cell(name: str, profile: str) -> Cell:
         f"recipes/table1/{name}.toml (and what it extends) + profiles/{profile}.toml.",
     )
     recipe = _check_stage_recipe(text, name, profile)
-    # What the files state (not the dataclass defaults): a new config field in the code does not make
-    # finished runs stale; a changed value in a cell, table1/base, base or the profile does.
-    digest = hashlib.sha256(json.dumps({"recipe": merged, "reproduce": repro}, sort_keys=True).encode()).hexdigest()[
+    # The values that differ from the code's defaults: a new config field does not make finished runs
+    # stale, nor does moving a value between the files and the defaults; a changed value does.
+    effective, defaults = flat_recipe(recipe), flat_recipe(Recipe())
+    stated = {k: v for k, v in effective.items() if v != defaults[k]}
+    digest = hashlib.sha256(json.dumps({"recipe": stated, "reproduce": repro}, sort_keys=True).encode()).hexdigest()[
         :16
     ]
     return Cell(

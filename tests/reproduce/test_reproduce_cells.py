@@ -93,3 +93,24 @@ def test_reproduce_is_a_command_of_the_main_cli(mvd):
     assert listed.stdout.splitlines()[0].startswith("lift_dreamer ") and "task=lift" in listed.stdout
     assert "--aggregate-only" in mvd("reproduce", "--help").stdout  # its own options, parsed by it
     one_line_error(mvd("reproduce", "--profile", "gpu"), "no profile 'gpu'")
+
+
+def test_a_profile_extends_a_size_recipe_and_never_sets_the_method(tmp_path, monkeypatch):
+    import mvd_pipeline.reproduce.cells as cells
+
+    smoke = load_recipe("smoke")
+    recipe = load_recipe(find_recipe(_write(tmp_path / "r.toml", resolve_cell("lift_dreamer", "smoke").recipe_toml)))
+    assert recipe.agent.world_model.deter == smoke.agent.world_model.deter  # the sizes come from smoke.toml
+    assert recipe.train.steps == 10 != smoke.train.steps  # the profile's own budget wins
+    assert recipe.method == "dreamer"
+
+    monkeypatch.setattr(cells, "PROFILE_DIR", tmp_path)
+    _write(tmp_path / "mine.toml", 'extends = "smoke"\nmethod = "dreamerv2"\n')
+    with pytest.raises(UserError) as err:
+        resolve_cell("lift_dreamer", "mine")
+    assert "sets method" in str(err.value) and "\n" not in str(err.value)
+
+
+def _write(path, text):
+    path.write_text(text)
+    return path
