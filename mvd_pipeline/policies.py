@@ -51,7 +51,7 @@ class ExpertPolicy:
     def __init__(self, env: MultiViewEnv):
         from mvd_pipeline.envs.experts import EXPERTS
 
-        self.controller = EXPERTS[env.spec.name](env)
+        self.controller = EXPERTS[env.spec.domain](env)
 
     def reset(self, seed: int) -> None:
         self.controller.reset(seed)

@@ -29,7 +29,7 @@ from mvd_pipeline.data.writer import (
     read_info,
     sidecar,
 )
-from mvd_pipeline.envs import TASK_SIMULATOR, get_task_spec, make_env, resolve_views
+from mvd_pipeline.envs import get_task_spec, make_env, resolve_views
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.policies import check_policy, make_policy
 from mvd_pipeline.progress import EpisodeProgress
@@ -126,14 +126,13 @@ def dataset_spec_for_env(task_name: str, env, path: Path, repo_id: str, video: b
         video,
         state_names=names if isinstance(names, list) and len(names) == env.state_dim else None,
     )
-    robot = "panda" if TASK_SIMULATOR[task_name] == "robosuite" else f"dm_control.{task_name.split('_')[0]}"
     return DatasetSpec(
         path=path,
         repo_id=repo_id,
         features=features,
         fps=int(round(fps)),
         task=f"{task_name}: {task.description}",
-        robot_type=robot,
+        robot_type=task.robot_type,
         use_videos=video,
     )
 

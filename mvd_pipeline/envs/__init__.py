@@ -74,6 +74,8 @@ TASKS: dict[str, TaskSpec] = {
             action_repeat=2,
             episode_steps=500,
             sim_dt=_DMC_DT,
+            simulator="dm_control",
+            domain="reacher",
             state_groups=_REACHER_STATE,
             description="DMC reacher-easy; one top-down render per step, view 1 with its right half "
             "black, view 2 with its left half black",
@@ -86,6 +88,8 @@ TASKS: dict[str, TaskSpec] = {
             action_repeat=2,
             episode_steps=500,
             sim_dt=_DMC_DT,
+            simulator="dm_control",
+            domain="reacher",
             state_groups=_REACHER_STATE,
             description="DMC reacher-easy, the full top-down view (single-view baseline)",
         ),
@@ -97,6 +101,8 @@ TASKS: dict[str, TaskSpec] = {
             action_repeat=2,
             episode_steps=500,
             sim_dt=_DMC_DT,
+            simulator="dm_control",
+            domain="pendulum",
             state_groups=_PENDULUM_STATE,
             description="DMC pendulum-swingup seen from directly above the pivot and from directly "
             "beside it, facing the swing plane",
@@ -109,6 +115,8 @@ TASKS: dict[str, TaskSpec] = {
             action_repeat=2,
             episode_steps=500,
             sim_dt=_DMC_DT,
+            simulator="dm_control",
+            domain="pendulum",
             state_groups=_PENDULUM_STATE,
             description="DMC pendulum-swingup, DMC's own default camera (single-view baseline)",
         ),
@@ -120,6 +128,8 @@ TASKS: dict[str, TaskSpec] = {
             action_repeat=1,
             episode_steps=500,
             sim_dt=_LIFT_DT,
+            simulator="robosuite",
+            domain="lift",
             state_groups=_LIFT_STATE,
             description="robosuite Lift, Panda, OSC pose + gripper, shaped reward; close front and "
             "side cameras on the table",
@@ -132,21 +142,17 @@ TASKS: dict[str, TaskSpec] = {
             action_repeat=1,
             episode_steps=500,
             sim_dt=_LIFT_DT,
+            simulator="robosuite",
+            domain="lift",
             state_groups=_LIFT_STATE,
             description="robosuite Lift, front camera only (single-view baseline)",
         ),
     )
 }
 
-# Which simulator each task runs on; tasks of different simulators must not share a process.
-TASK_SIMULATOR: dict[str, str] = {
-    "reacher_blind": "dm_control",
-    "reacher_single": "dm_control",
-    "pendulum_dual": "dm_control",
-    "pendulum_single": "dm_control",
-    "lift": "robosuite",
-    "lift_single": "robosuite",
-}
+# Which simulator each task runs on (from the task records); tasks of different simulators must not share
+# a process.
+TASK_SIMULATOR: dict[str, str] = {name: spec.simulator for name, spec in TASKS.items()}
 
 
 def get_task_spec(name: str) -> TaskSpec:
@@ -206,7 +212,7 @@ def make_env(
     seed = _check_int("seed", seed, 0, 2**32 - 1)
     views = resolve_views(spec, views)
     kwargs = dict(size=size, action_repeat=action_repeat, seed=seed, views=views, episode_steps=episode_steps)
-    if TASK_SIMULATOR[task] == "dm_control":
+    if spec.simulator == "dm_control":
         from mvd_pipeline.envs.dmc import make_dmc_env
 
         return make_dmc_env(spec, **kwargs)

@@ -24,6 +24,8 @@ class TaskSpec:
     action_repeat: int  # default simulator steps per agent step
     episode_steps: int  # default agent steps per episode (after action repeat)
     sim_dt: float  # simulator seconds per physics step (control timestep)
+    simulator: str  # "dm_control" | "robosuite"; tasks of different simulators never share a process
+    domain: str  # the scene ("reacher", "pendulum", "lift"): its builder, its scripted expert, its robot
     description: str = ""
     # The parts of the low-dimensional state, (name, size) in state order, sizes summing to the
     # state size: the dataset's `observation.state` names ("name.0", ...) and the probe's groups.
@@ -32,6 +34,11 @@ class TaskSpec:
     def fps(self, action_repeat: int | None = None) -> float:
         """Agent steps per simulated second: the dataset's fps."""
         return 1.0 / (self.sim_dt * (action_repeat or self.action_repeat))
+
+    @property
+    def robot_type(self) -> str:
+        """The dataset's `robot_type`."""
+        return "panda" if self.simulator == "robosuite" else f"{self.simulator}.{self.domain}"
 
     @property
     def state_dim(self) -> int:

@@ -77,11 +77,9 @@ def _build_pendulum(seed: int):
     return control.Environment(physics, task, time_limit=float("inf"))
 
 
-_BUILDERS = {
-    "reacher_blind": (_build_reacher, _REACHER_VIEWS),
-    "reacher_single": (_build_reacher, _REACHER_VIEWS),
-    "pendulum_dual": (_build_pendulum, _PENDULUM_VIEWS),
-    "pendulum_single": (_build_pendulum, _PENDULUM_VIEWS),
+_BUILDERS = {  # by TaskSpec.domain
+    "reacher": (_build_reacher, _REACHER_VIEWS),
+    "pendulum": (_build_pendulum, _PENDULUM_VIEWS),
 }
 
 
@@ -89,7 +87,7 @@ class DMCMultiViewEnv(SimulatorEnvBase):
     """A dm_control task that renders several views per agent step (see module docstring)."""
 
     def __init__(self, spec: TaskSpec, *, size: int, action_repeat: int, seed: int, views, episode_steps: int):
-        build, view_table = _BUILDERS[spec.name]
+        build, view_table = _BUILDERS[spec.domain]
         self.spec = spec
         self.views = tuple(views)
         self.size = size

@@ -146,11 +146,4 @@ class LiftExpert:
         return np.clip(action, -1, 1).astype(np.float32)
 
 
-EXPERTS = {
-    "reacher_blind": ReacherExpert,
-    "reacher_single": ReacherExpert,
-    "pendulum_dual": PendulumExpert,
-    "pendulum_single": PendulumExpert,
-    "lift": LiftExpert,
-    "lift_single": LiftExpert,
-}
+EXPERTS = {"reacher": ReacherExpert, "pendulum": PendulumExpert, "lift": LiftExpert}  # by TaskSpec.domain

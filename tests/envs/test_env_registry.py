@@ -108,3 +108,16 @@ def test_integer_like_arguments_are_accepted():
         assert (env.size, env.episode_steps) == (16, 4) and type(env.size) is int
     finally:
         env.close()
+
+
+def test_each_task_record_holds_its_simulator_scene_and_robot():
+    robots = {name: spec.robot_type for name, spec in TASKS.items()}
+    assert robots == {
+        "reacher_blind": "dm_control.reacher",
+        "reacher_single": "dm_control.reacher",
+        "pendulum_dual": "dm_control.pendulum",
+        "pendulum_single": "dm_control.pendulum",
+        "lift": "panda",
+        "lift_single": "panda",
+    }
+    assert TASK_SIMULATOR == {name: spec.simulator for name, spec in TASKS.items()}
