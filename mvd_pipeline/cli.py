@@ -12,6 +12,7 @@ from typing import Annotated
 import typer
 
 from mvd_pipeline import __version__
+from mvd_pipeline.envs.base import IMAGE_SIZE
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.signals import interrupted_exit_code, stop_on_sigterm
 
@@ -69,7 +70,7 @@ def collect(
     video: Annotated[bool, typer.Option("--video/--no-video", help="Store images as mp4 video or PNG.")] = True,
     episode_steps: Annotated[int | None, typer.Option(help="Cap on agent steps per episode.")] = None,
     views: Annotated[str | None, typer.Option(help="Comma-separated cameras (default: the task's).")] = None,
-    size: Annotated[int, typer.Option(help="Image height = width in pixels.")] = 64,
+    size: Annotated[int, typer.Option(help="Image height = width in pixels.")] = IMAGE_SIZE,
     action_repeat: Annotated[int | None, typer.Option(help="Simulator steps per agent step.")] = None,
     quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
 ):

@@ -55,10 +55,11 @@ import numpy as np
 from mvd_pipeline.atomic import write_text_atomic
 from mvd_pipeline.data.features import ACTION, DONE, REWARD, TRUNCATED, image_key, views_of
 from mvd_pipeline.data.writer import check_metadata, is_lerobot_dataset, read_info, sidecar
+from mvd_pipeline.envs.base import IMAGE_SIZE, model_image_size
 from mvd_pipeline.errors import UserError
 
 CACHE_FORMAT = 1
-DEFAULT_IMAGE_SIZE = 64
+DEFAULT_IMAGE_SIZE = IMAGE_SIZE
 MIN_IMAGE_SIZE = 16
 TOLERANCE_S = 1e-4  # lerobot's default timestamp tolerance
 _DECODE_CHUNK = 256  # frames decoded (and resized) at a time
@@ -116,6 +117,23 @@ def check_image_size(image_size) -> int:
     if image_size < MIN_IMAGE_SIZE:
         raise UserError(f"image size {image_size} is too small (the minimum is {MIN_IMAGE_SIZE} pixels); use e.g. 64")
     return int(image_size)
+
+
+def dataset_image_size(dataset: Path, views: list[str] | None = None) -> int:
+    """The size a model trains at on this dataset: its cameras' own (square, the same for every chosen
+    view, and one the model's convolutions take), else the paper's 64 (frames are then resized)."""
+    features = read_info(dataset)["features"]
+    shapes = set()
+    for v in views or views_of(features):
+        feature = features.get(image_key(v), {})
+        shape = tuple(feature.get("shape", ()))
+        channels_first = list(feature.get("names") or [])[:1] == ["channels"]
+        shapes.add(shape[1:3] if channels_first else shape[:2])
+    if len(shapes) == 1:
+        ((h, w),) = shapes
+        if h == w and model_image_size(int(h)):
+            return int(h)
+    return IMAGE_SIZE
 
 
 # ------------------------------------------------------------------------------------------------
@@ -1022,4 +1040,11 @@ def split_episodes(n: int, holdout_fraction: float = 0.1, seed: int = 0) -> tupl
     return sorted(int(i) for i in order[k:]), sorted(int(i) for i in order[:k])
 
 
-__all__ = ["EpisodeCache", "open_dataset", "split_episodes", "check_image_size", "DEFAULT_IMAGE_SIZE"]
+__all__ = [
+    "EpisodeCache",
+    "open_dataset",
+    "split_episodes",
+    "check_image_size",
+    "dataset_image_size",
+    "DEFAULT_IMAGE_SIZE",
+]

@@ -29,7 +29,7 @@ from mvd_pipeline.data.writer import (
     read_info,
     sidecar,
 )
-from mvd_pipeline.envs import get_task_spec, make_env, resolve_views
+from mvd_pipeline.envs import IMAGE_SIZE, get_task_spec, make_env, resolve_views
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.policies import check_policy, make_policy
 from mvd_pipeline.progress import EpisodeProgress
@@ -51,7 +51,7 @@ class CollectConfig:
     seed: int = 0
     video: bool = True
     episode_steps: int | None = None
-    size: int = 64
+    size: int = IMAGE_SIZE
     action_repeat: int | None = None
     views: list[str] | None = None
 

@@ -18,10 +18,11 @@ from __future__ import annotations
 import numbers
 from collections.abc import Sequence
 
-from mvd_pipeline.envs.base import MultiViewEnv, StepResult, TaskSpec
+from mvd_pipeline.envs.base import IMAGE_SIZE, MultiViewEnv, StepResult, TaskSpec, model_image_size
 from mvd_pipeline.errors import UserError
 
 __all__ = [
+    "IMAGE_SIZE",
     "TASKS",
     "TASK_SIMULATOR",
     "MultiViewEnv",
@@ -29,6 +30,7 @@ __all__ = [
     "TaskSpec",
     "get_task_spec",
     "make_env",
+    "model_image_size",
     "resolve_views",
 ]
 
@@ -192,7 +194,7 @@ def _check_int(name: str, value, low: int, high: int | None = None) -> int:
 def make_env(
     task: str,
     *,
-    size: int = 64,
+    size: int = IMAGE_SIZE,
     action_repeat: int | None = None,
     seed: int = 0,
     views: Sequence[str] | str | None = None,

@@ -146,6 +146,18 @@ def stored_recipe(run_dir: Path) -> dict | None:
     return state["recipe"]
 
 
+def env_settings(checkpoint: Checkpoint, task: str) -> dict:
+    """How to build `task`'s environment for this model: at the image size it was trained at, and with
+    the action repeat of its data (a finetune run's own env, else the training dataset's fps)."""
+    from mvd_pipeline.envs import get_task_spec
+
+    repeat = checkpoint.state.get("env", {}).get("action_repeat")
+    fps = checkpoint.state.get("dataset", {}).get("fps")
+    if repeat is None and fps:
+        repeat = max(1, round(1.0 / (get_task_spec(task).sim_dt * fps)))
+    return {"size": int(checkpoint.agent_description["image_size"]), "action_repeat": repeat}
+
+
 def resolve_checkpoint(path: Path | str) -> Path:
     """A checkpoint folder, or a run folder (its newest checkpoint)."""
     path = Path(path)

@@ -18,7 +18,7 @@ from mvd_pipeline.envs import get_task_spec, make_env
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.rollout import play_episode
 from mvd_pipeline.train.agent_policy import AgentPolicy
-from mvd_pipeline.train.checkpoint import agent_from_checkpoint, load_checkpoint
+from mvd_pipeline.train.checkpoint import agent_from_checkpoint, env_settings, load_checkpoint
 
 EVAL_SEED = 1_000_000  # evaluation episodes use seeds no collection run reaches by default
 
@@ -106,7 +106,9 @@ def evaluate_agent(
     policy's filtered (h, z) per step and `StepResult.state`), for the linear state probe."""
     check_task_views(task, views)
     present = list(views) if present is None else present
-    env = make_env(task, views=views, seed=seed, episode_steps=episode_steps, action_repeat=action_repeat)
+    env = make_env(  # at the model's image size
+        task, size=agent.image_size, views=views, seed=seed, episode_steps=episode_steps, action_repeat=action_repeat
+    )
     try:
         policy = AgentPolicy(
             agent,
@@ -160,7 +162,7 @@ def evaluate(
             )
     agent = agent_from_checkpoint(checkpoint, device)
     agent.eval()
-    action_repeat = checkpoint.state.get("env", {}).get("action_repeat")
+    action_repeat = env_settings(checkpoint, task)["action_repeat"]
     probe_data: list | None = [] if probe else None
     returns, video_path = evaluate_agent(
         agent, task, views, episodes, present, seed, episode_steps, video, action_repeat, probe_data=probe_data

@@ -29,7 +29,7 @@ from mvd_pipeline.config import Recipe
 from mvd_pipeline.data.collect import dataset_spec_for_env, repo_id_of
 from mvd_pipeline.data.features import image_key
 from mvd_pipeline.data.writer import BackgroundDatasetWriter, check_metadata, is_lerobot_dataset, read_info
-from mvd_pipeline.envs import get_task_spec, make_env
+from mvd_pipeline.envs import IMAGE_SIZE, get_task_spec, make_env
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.policies import RandomPolicy
 from mvd_pipeline.progress import StepProgress, console
@@ -38,6 +38,7 @@ from mvd_pipeline.train.agent_policy import AgentPolicy
 from mvd_pipeline.train.checkpoint import (
     agent_from_checkpoint,
     check_resumable,
+    env_settings,
     latest_checkpoint,
     load_checkpoint,
     restore_learner,
@@ -62,9 +63,19 @@ class FinetuneResult:
 
 
 def _start(
-    task: str, out: Path, recipe: Recipe, from_run: Path | None, from_scratch: bool, resume: bool, device: torch.device
+    task: str,
+    out: Path,
+    recipe: Recipe,
+    from_run: Path | None,
+    from_scratch: bool,
+    resume: bool,
+    device: torch.device,
+    dataset: Path,
 ):
-    """(learner, views, counters, kind) from a resumed finetune run, a pretrained run, or scratch."""
+    """(learner, views, counters, action repeat) from a resumed finetune run, a pretrained run, or scratch.
+    A fresh model is built at the dataset's image size (the paper's 64 for a new dataset); the action
+    repeat is the source run's (None: the task's own)."""
+    from mvd_pipeline.data.cache import dataset_image_size
     from mvd_pipeline.models import Learner, build_agent
 
     previous = resume_point(out, resume)
@@ -84,10 +95,10 @@ def _start(
             recipe.method,
             len(views),
             get_task_spec(task).action_dim,
-            64,
+            dataset_image_size(dataset, views) if is_lerobot_dataset(dataset) else IMAGE_SIZE,
             dataclasses.replace(recipe.agent, device=str(device)),
         )
-        return Learner(agent), views, {"env_steps": 0, "episodes": 0, "updates": 0}
+        return Learner(agent), views, {"env_steps": 0, "episodes": 0, "updates": 0}, None
     views = list(source.state["dataset"]["views"])
     check_task_views(task, views)
     if source.agent_description["action_dim"] != get_task_spec(task).action_dim:
@@ -110,7 +121,7 @@ def _start(
     learner = Learner(agent)
     restore_learner(learner, source)
     counters = source.state.get("counters", {"env_steps": 0, "episodes": 0, "updates": source.step})
-    return learner, views, dict(counters)
+    return learner, views, dict(counters), env_settings(source, task)["action_repeat"]
 
 
 def finetune(
@@ -151,13 +162,21 @@ def _finetune(
     device = resolve_device(train.device)
     if from_scratch or resume:
         torch.manual_seed(train.seed)
-    learner, views, counters = _start(task, out, recipe, from_run, from_scratch, resume, device)
+    learner, views, counters, action_repeat = _start(task, out, recipe, from_run, from_scratch, resume, device, dataset)
     agent = learner.agent
     # The recipe stored with the checkpoints holds the model actually trained (a --from run's own), so a
     # resume rebuilds exactly that one.
     recipe = dataclasses.replace(recipe, method=agent.method, agent=agent.config)
     episode_steps = ft.episode_steps or None
-    env = make_env(task, views=views, seed=train.seed, episode_steps=episode_steps)
+    # The environment renders at the model's size and steps at its data's action repeat.
+    env = make_env(
+        task,
+        size=agent.image_size,
+        action_repeat=action_repeat,
+        views=views,
+        seed=train.seed,
+        episode_steps=episode_steps,
+    )
     # Keep the storage kind (video or PNG images) of an existing dataset; new ones store video.
     stored = read_info(dataset)["features"] if is_lerobot_dataset(dataset) else {}
     video = not stored or any(stored.get(image_key(v), {}).get("dtype") == "video" for v in views)
@@ -264,6 +283,7 @@ def _finetune(
                         ft.eval_episodes,
                         episode_steps=episode_steps,
                         seed=10_000_000 + counters["env_steps"],
+                        action_repeat=env.action_repeat,
                     )
                     mean = sum(returns) / len(returns)
                     eval_returns.append((counters["env_steps"], mean))

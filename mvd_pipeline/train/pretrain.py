@@ -23,6 +23,7 @@ from pathlib import Path
 import torch
 
 from mvd_pipeline.config import Recipe
+from mvd_pipeline.data.writer import read_info
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.progress import StepProgress, console
 from mvd_pipeline.train.checkpoint import (
@@ -182,7 +183,7 @@ def pretrain(
 def _pretrain(
     dataset: str | Path, recipe: Recipe, out: Path, resume: bool, root: Path, show_progress: bool
 ) -> PretrainResult:
-    from mvd_pipeline.data.cache import EpisodeCache, open_dataset, split_episodes
+    from mvd_pipeline.data.cache import EpisodeCache, dataset_image_size, open_dataset, split_episodes
     from mvd_pipeline.data.sampler import SequenceSampler
     from mvd_pipeline.models import Learner, build_agent, get_method
     from mvd_pipeline.models.methods import min_views
@@ -209,7 +210,9 @@ def _pretrain(
     cache = EpisodeCache.load_or_build(
         path,
         views=views,
-        image_size=64 if checkpoint is None else checkpoint.agent_description["image_size"],
+        image_size=dataset_image_size(path, views)
+        if checkpoint is None
+        else checkpoint.agent_description["image_size"],
         progress=show_progress and dist.main,
         min_views=min_views(recipe.method),
     )
@@ -255,6 +258,7 @@ def _pretrain(
             "path": str(path),
             "views": list(cache.views),
             "image_size": cache.image_size,
+            "fps": float(read_info(path)["fps"]),  # with the task's sim_dt, the action repeat to act with
             "action_dim": cache.action_dim,
             "episodes": cache.num_episodes,
             "frames": cache.num_frames,

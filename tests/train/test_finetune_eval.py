@@ -258,3 +258,62 @@ def test_eval_plays_baselines_on_the_same_seeds(pretrained, mvd, tmp_path):
     assert "random policy" in result.stdout and "expert policy" in result.stdout
     bad = mvd("eval", str(run), "--task", "pendulum_dual", "--baselines", "oracle")
     assert bad.returncode == 2 and "unknown baseline 'oracle'" in bad.stderr
+
+
+def test_the_image_size_travels_with_the_data(tmp_path, mvd):
+    """A dataset collected at 32 pixels pretrains a 32-pixel model, which finetunes and evaluates in a
+    32-pixel environment (48, the size the issue suggests, is not one the convolutions take: 16, 32,
+    64, 128, ...; such a dataset trains at 64 with resized frames)."""
+    dataset = collect(
+        CollectConfig(
+            task="pendulum_dual",
+            episodes=2,
+            repo_id="t/small",
+            root=tmp_path,
+            episode_steps=STEPS,
+            size=32,
+            video=False,
+        ),
+        show_progress=False,
+    ).path
+    run, ft = tmp_path / "pre", tmp_path / "ft"
+    pre = mvd("pretrain", "--dataset", str(dataset), "--method", "dreamer", "--steps", "2", "--out", str(run), *SMOKE)
+    assert pre.returncode == 0, pre.stderr
+    assert load_checkpoint(run).agent_description["image_size"] == 32
+    tuned = mvd(
+        "finetune",
+        "--task",
+        "pendulum_dual",
+        "--from",
+        str(run),
+        "--dataset",
+        str(dataset),
+        "--out",
+        str(ft),
+        "--env-steps",
+        str(STEPS),
+        "--episode-steps",
+        str(STEPS),
+        "--set",
+        "finetune.eval_every=100000",
+        *SMOKE,
+    )
+    assert tuned.returncode == 0, tuned.stderr
+    info = json.loads((dataset / "meta" / "info.json").read_text())
+    assert info["total_episodes"] == 3  # the appended episode has the dataset's 32-pixel schema
+    assert info["features"]["observation.images.above"]["shape"][:2] == [32, 32]
+    assert load_checkpoint(ft).agent_description["image_size"] == 32
+    evaluated = mvd(
+        "eval",
+        str(ft),
+        "--task",
+        "pendulum_dual",
+        "--episodes",
+        "1",
+        "--episode-steps",
+        "10",
+        "--json",
+        str(tmp_path / "e.json"),
+    )
+    assert evaluated.returncode == 0, evaluated.stderr
+    assert len(json.loads((tmp_path / "e.json").read_text())["results"][0]["returns"]) == 1
