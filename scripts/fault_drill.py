@@ -49,6 +49,28 @@ def start(*args: str, module: str = "mvd_pipeline.cli") -> subprocess.Popen:
     )
 
 
+def start_long_pretrain(dataset: Path, run: Path, *settings: str) -> subprocess.Popen:
+    """A pretrain that would run for hours, logging every update, checkpointing only by time if at all."""
+    extra = [x for setting in settings for x in ("--set", setting)]
+    return start(
+        "pretrain",
+        "--dataset",
+        str(dataset),
+        "--method",
+        "dreamer",
+        "--steps",
+        "100000",
+        "--out",
+        str(run),
+        "--set",
+        "train.checkpoint_every=100000",
+        "--set",
+        "train.log_every=1",
+        *extra,
+        *SMOKE,
+    )
+
+
 def wait_until(condition, proc, timeout=300) -> None:
     deadline = time.time() + timeout
     while not condition():
@@ -175,22 +197,7 @@ def drill(work: Path) -> None:
 
     # SIGTERM to pretrain (kill PID, docker stop), and a second process on its run folder meanwhile.
     run = work / "runs" / "pre"
-    proc = start(
-        "pretrain",
-        "--dataset",
-        str(base),
-        "--method",
-        "dreamer",
-        "--steps",
-        "100000",
-        "--out",
-        str(run),
-        "--set",
-        "train.checkpoint_every=100000",
-        "--set",
-        "train.log_every=1",
-        *SMOKE,
-    )
+    proc = start_long_pretrain(base, run)
     wait_until(lambda: len(rows(run)) >= 5, proc)
     second = mvd("pretrain", "--dataset", str(base), "--method", "dreamer", "--out", str(run), "--resume", *SMOKE)
     report("second pretrain on the same --out", f"exit {second.returncode}: {second.stderr.strip()}")
@@ -205,24 +212,7 @@ def drill(work: Path) -> None:
 
     # kill -9 (no chance to save): the wall-clock checkpoints bound the loss.
     run = work / "runs" / "nine"
-    proc = start(
-        "pretrain",
-        "--dataset",
-        str(base),
-        "--method",
-        "dreamer",
-        "--steps",
-        "100000",
-        "--out",
-        str(run),
-        "--set",
-        "train.checkpoint_every=100000",
-        "--set",
-        "train.log_every=1",
-        "--set",
-        "train.checkpoint_minutes=0.05",
-        *SMOKE,
-    )
+    proc = start_long_pretrain(base, run, "train.checkpoint_minutes=0.05")
     wait_until(lambda: len(checkpoints(run)) >= 2, proc)
     time.sleep(2.0)
     stop(proc, signal.SIGKILL, group=True)
