@@ -42,12 +42,11 @@ REFERENCE = {"total": 8.7, "wm": 3.4, "ac": 5.3, "rss_gb": 6.0}
 def bench_config(quick: bool):
     from mvd_pipeline.models import AgentConfig, BehaviorConfig, WorldModelConfig
 
-    if quick:
-        wm = WorldModelConfig(
-            deter=32, hidden=32, stoch=8, classes=8, cnn_depth=4, mlp_units=32, mlp_layers=1, contrastive_dim=16
-        )
-        bh = BehaviorConfig(horizon=3, mlp_units=32, mlp_layers=1)
-        return AgentConfig(world_model=wm, behavior=bh), dict(batch=4, seq=8, image=16)
+    if quick:  # the smoke recipe's model and batch (written once, in recipes/smoke.toml), on 16-pixel images
+        from mvd_pipeline.config import load_recipe
+
+        smoke = load_recipe("smoke")
+        return smoke.agent, dict(batch=smoke.train.batch_size, seq=smoke.train.seq_len, image=16)
     wm = WorldModelConfig(deter=512, hidden=512, stoch=32, classes=32, cnn_depth=32, mlp_units=512, mlp_layers=2)
     bh = BehaviorConfig(horizon=15, mlp_units=512, mlp_layers=2)
     return AgentConfig(world_model=wm, behavior=bh), dict(batch=16, seq=64, image=64)
