@@ -212,7 +212,9 @@ def test_sigterm_to_finetune_writes_a_checkpoint_of_the_finished_episodes(pendul
     assert counters["updates"] > 0 and counters["episodes"] >= 2
     assert counters["env_steps"] == STEPS * counters["episodes"]  # the dropped episode is not claimed
     episodes, frames = _dataset_frames(dataset)
-    assert episodes == 3 + counters["episodes"] and frames == STEPS * episodes
+    # never claims an episode the dataset lacks (a signal between the writer's submit and the count can
+    # leave the dataset one episode ahead of the counter, never behind)
+    assert episodes - 3 in (counters["episodes"], counters["episodes"] + 1) and frames == STEPS * episodes
 
 
 @pytest.mark.timeout(600)
