@@ -119,16 +119,29 @@ def check_image_size(image_size) -> int:
     return int(image_size)
 
 
+def _camera_shape(features: dict, view: str, dataset_name: str) -> tuple[int, int]:
+    """(height, width) of a camera feature stored HWC or CHW; a UserError if it is no usable RGB image."""
+    shape = tuple(features[image_key(view)]["shape"])
+    names = features[image_key(view)].get("names") or ["height", "width", "channels"]
+    if len(shape) != 3:
+        raise UserError(f"camera {view} of {dataset_name} has shape {shape}, not (H, W, 3); it cannot be used")
+    if list(names)[:1] == ["channels"] or (shape[0] == 3 and shape[2] != 3):
+        shape = (shape[1], shape[2], shape[0])
+    if shape[2] != 3:
+        raise UserError(f"camera {view} of {dataset_name} has {shape[2]} channels, not 3 (RGB); choose other --views")
+    if min(shape[0], shape[1]) < MIN_IMAGE_SIZE:
+        raise UserError(
+            f"camera {view} of {dataset_name} is {shape[0]}x{shape[1]}, smaller than "
+            f"{MIN_IMAGE_SIZE} pixels; it cannot be used"
+        )
+    return int(shape[0]), int(shape[1])
+
+
 def dataset_image_size(dataset: Path, views: list[str] | None = None) -> int:
     """The size a model trains at on this dataset: its cameras' own (square, the same for every chosen
     view, and one the model's convolutions take), else the paper's 64 (frames are then resized)."""
     features = read_info(dataset)["features"]
-    shapes = set()
-    for v in views or views_of(features):
-        feature = features.get(image_key(v), {})
-        shape = tuple(feature.get("shape", ()))
-        channels_first = list(feature.get("names") or [])[:1] == ["channels"]
-        shapes.add(shape[1:3] if channels_first else shape[:2])
+    shapes = {_camera_shape(features, v, dataset.name) for v in views or views_of(features) if image_key(v) in features}
     if len(shapes) == 1:
         ((h, w),) = shapes
         if h == w and model_image_size(int(h)):
@@ -218,22 +231,7 @@ def _read_source(path: Path, views: list[str] | None, image_size: int) -> _Sourc
     if ACTION not in features:
         raise UserError(f"{path} has no 'action' feature; the world model needs the actions")
     action_dim = int(np.prod(features[ACTION]["shape"]))
-    shapes = {}
-    for v in chosen:
-        shape = tuple(features[image_key(v)]["shape"])
-        names = features[image_key(v)].get("names") or ["height", "width", "channels"]
-        if len(shape) != 3:
-            raise UserError(f"camera {v} of {path.name} has shape {shape}, not (H, W, 3); it cannot be used")
-        if list(names)[:1] == ["channels"] or (shape[0] == 3 and shape[2] != 3):
-            shape = (shape[1], shape[2], shape[0])
-        if shape[2] != 3:
-            raise UserError(f"camera {v} of {path.name} has {shape[2]} channels, not 3 (RGB); choose other --views")
-        if min(shape[0], shape[1]) < MIN_IMAGE_SIZE:
-            raise UserError(
-                f"camera {v} of {path.name} is {shape[0]}x{shape[1]}, smaller than "
-                f"{MIN_IMAGE_SIZE} pixels; it cannot be used"
-            )
-        shapes[v] = (int(shape[0]), int(shape[1]))
+    shapes = {v: _camera_shape(features, v, path.name) for v in chosen}
 
     files = sorted((path / "meta" / "episodes").glob("*/*.parquet"))
     episodes: list[dict] = []
@@ -862,6 +860,11 @@ class EpisodeCache:
     @property
     def image_size(self) -> int:
         return int(self._manifest["image_size"])
+
+    @property
+    def fps(self) -> float:
+        """The dataset's frames per second (with a task's sim_dt, the action repeat it was recorded at)."""
+        return float(self._manifest["config"]["fps"])
 
     @property
     def action_dim(self) -> int:

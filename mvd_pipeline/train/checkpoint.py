@@ -137,7 +137,7 @@ def stored_recipe(run_dir: Path) -> dict | None:
     newest = latest_checkpoint(Path(run_dir))
     if newest is None:
         return None
-    state = load_checkpoint(newest).state
+    state = _read_state(newest)  # the weights are not needed to read the recipe
     if "recipe" not in state:
         raise UserError(
             f"{newest} stores no recipe, so --resume cannot tell what the run was started with; "
@@ -172,14 +172,20 @@ def resolve_checkpoint(path: Path | str) -> Path:
     return newest
 
 
-def load_checkpoint(path: Path | str) -> Checkpoint:
-    path = resolve_checkpoint(path)
+def _read_state(path: Path) -> dict:
+    """A checkpoint folder's state.json, checked to be an mvd checkpoint's."""
     try:
         state = json.loads((path / "state.json").read_text())
     except (OSError, json.JSONDecodeError) as e:
         raise UserError(f"{path}/state.json is unreadable ({e}); it is not an mvd checkpoint") from None
     if state.get("format") != FORMAT:
         raise UserError(f"{path} is not an mvd checkpoint (format {state.get('format')!r}, expected {FORMAT!r})")
+    return state
+
+
+def load_checkpoint(path: Path | str) -> Checkpoint:
+    path = resolve_checkpoint(path)
+    state = _read_state(path)
     try:
         model = load_file(path / "model.safetensors")
         training = load_file(path / "training.safetensors")

@@ -23,7 +23,6 @@ from pathlib import Path
 import torch
 
 from mvd_pipeline.config import Recipe
-from mvd_pipeline.data.writer import read_info
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.progress import StepProgress, console
 from mvd_pipeline.train.checkpoint import (
@@ -258,7 +257,7 @@ def _pretrain(
             "path": str(path),
             "views": list(cache.views),
             "image_size": cache.image_size,
-            "fps": float(read_info(path)["fps"]),  # with the task's sim_dt, the action repeat to act with
+            "fps": cache.fps,  # with the task's sim_dt, the action repeat to act with
             "action_dim": cache.action_dim,
             "episodes": cache.num_episodes,
             "frames": cache.num_frames,
