@@ -28,7 +28,7 @@ DEFAULT_TASKS = ("pendulum_dual", "reacher_blind", "lift")
 _COLLECT_SNIPPET = """
 import json, sys
 from pathlib import Path
-from mvd_pipeline.data.collect import CollectConfig, collect
+from mvd_pipeline.stages.collect import CollectConfig, collect
 if __name__ == "__main__":
     task, episodes, steps, workers, root = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), sys.argv[5]
     r = collect(CollectConfig(task=task, episodes=episodes, episode_steps=steps, workers=workers, root=Path(root),
@@ -57,8 +57,8 @@ _PSNR_SNIPPET = """
 import json, sys, numpy as np
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from mvd_pipeline.envs import make_env
-from mvd_pipeline.policies import RandomPolicy
-from mvd_pipeline.rollout import play_episode
+from mvd_pipeline.stages.policies import RandomPolicy
+from mvd_pipeline.stages.rollout import play_episode
 task, root, repo, steps = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
 d = LeRobotDataset(repo, root=f"{root}/{repo}")
 env = make_env(task, episode_steps=steps)

@@ -24,7 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-EVAL_SEED = 1_000_000  # = mvd_pipeline.train.evaluate.EVAL_SEED (not imported: it pulls in torch)
+EVAL_SEED = 1_000_000  # = mvd_pipeline.stages.evaluate.EVAL_SEED (not imported: it pulls in torch)
 _MARK = "BENCH_EXPERTS "
 
 
@@ -33,7 +33,7 @@ def _episodes(task: str, policy_name: str, noise: float, episodes: int, episode_
 
     import mvd_pipeline  # noqa: F401  (MUJOCO_GL before mujoco)
     from mvd_pipeline.envs import make_env
-    from mvd_pipeline.policies import make_policy
+    from mvd_pipeline.stages.policies import make_policy
 
     env = make_env(task, size=16, episode_steps=episode_steps)
     policy = make_policy(policy_name, env, noise=noise)

@@ -37,9 +37,9 @@ REPO = Path(__file__).resolve().parents[1]
 BASELINE_SNIPPET = """
 import json, sys
 from mvd_pipeline.envs import make_env
-from mvd_pipeline.policies import make_policy
-from mvd_pipeline.rollout import play_episode
-from mvd_pipeline.train.evaluate import EVAL_SEED
+from mvd_pipeline.stages.policies import make_policy
+from mvd_pipeline.stages.rollout import play_episode
+from mvd_pipeline.stages.evaluate import EVAL_SEED
 task, policy_name, episodes = sys.argv[1], sys.argv[2], int(sys.argv[3])
 env = make_env(task, seed=EVAL_SEED)
 policy = make_policy(policy_name, env)

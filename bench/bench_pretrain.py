@@ -26,7 +26,7 @@ import json, sys
 from pathlib import Path
 from mvd_pipeline.config import load_recipe
 from mvd_pipeline.data.cache import EpisodeCache
-from mvd_pipeline.train.pretrain import pretrain
+from mvd_pipeline.stages.pretrain import pretrain
 
 def status():
     text = open("/proc/self/status").read()
@@ -46,7 +46,7 @@ if __name__ == "__main__":
 
 
 def _dataset(root: Path, name: str, episodes: int, steps: int) -> Path:
-    from mvd_pipeline.data.collect import CollectConfig, collect
+    from mvd_pipeline.stages.collect import CollectConfig, collect
 
     return collect(
         CollectConfig(task="pendulum_dual", episodes=episodes, repo_id=f"bench/{name}", root=root, episode_steps=steps),

@@ -182,7 +182,7 @@ def main() -> None:
     args = parser.parse_args()
 
     from mvd_pipeline.data.cache import EpisodeCache
-    from mvd_pipeline.data.collect import CollectConfig, collect
+    from mvd_pipeline.stages.collect import CollectConfig, collect
 
     results: dict = {"cpu_count": os.cpu_count()}
     work = Path(tempfile.mkdtemp(prefix="bench-sampler-"))

@@ -12,8 +12,8 @@ from typing import Annotated
 import typer
 
 from mvd_pipeline import __version__
-from mvd_pipeline.envs.base import IMAGE_SIZE
 from mvd_pipeline.errors import UserError
+from mvd_pipeline.image_size import IMAGE_SIZE
 from mvd_pipeline.signals import interrupted_exit_code, stop_on_sigterm
 
 app = typer.Typer(
@@ -75,9 +75,9 @@ def collect(
     quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
 ):
     """Record simulator episodes into a LeRobot v3 dataset (appends to an existing one)."""
-    from mvd_pipeline.data.collect import CollectConfig
-    from mvd_pipeline.data.collect import collect as run_collect
     from mvd_pipeline.data.hub import append_provenance
+    from mvd_pipeline.stages.collect import CollectConfig
+    from mvd_pipeline.stages.collect import collect as run_collect
 
     cfg = CollectConfig(
         task=task,
@@ -156,7 +156,7 @@ def _recipe(
     run (`resume_run`, once it has a checkpoint) goes on with the recipe it was started with; what this
     command adds is laid over that one and must agree with it unless `override`."""
     from mvd_pipeline.config import Recipe, load_recipe, resume_recipe
-    from mvd_pipeline.train.checkpoint import stored_recipe
+    from mvd_pipeline.runs.checkpoint import stored_recipe
 
     extra = [
         f"{key}={value!r}" if isinstance(value, str) else f"{key}={str(value).lower()}"
@@ -215,7 +215,7 @@ def pretrain(
     quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
 ):
     """Pretrain a world model (and actor-critic) offline on a LeRobot dataset."""
-    from mvd_pipeline.train.pretrain import pretrain as run_pretrain
+    from mvd_pipeline.stages.pretrain import pretrain as run_pretrain
 
     loaded = _recipe(
         recipe,
@@ -257,7 +257,7 @@ def finetune(
     quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
 ):
     """Train online: act with the actor, append episodes to the dataset, learn in imagination."""
-    from mvd_pipeline.train.finetune import finetune as run_finetune
+    from mvd_pipeline.stages.finetune import finetune as run_finetune
 
     loaded = _recipe(
         recipe,
@@ -317,9 +317,9 @@ def evaluate(
     import numpy as np
 
     from mvd_pipeline.atomic import write_json_atomic
-    from mvd_pipeline.policies import POLICIES
-    from mvd_pipeline.train.evaluate import baseline_returns
-    from mvd_pipeline.train.evaluate import evaluate as run_eval
+    from mvd_pipeline.stages.evaluate import baseline_returns
+    from mvd_pipeline.stages.evaluate import evaluate as run_eval
+    from mvd_pipeline.stages.policies import POLICIES
 
     present = views.split(",") if views else None
     baseline_names = [b for b in (baselines or "").split(",") if b]
@@ -396,7 +396,7 @@ def probe(
     quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
 ):
     """Linear probe of the true state from the model's filtered latent, all cameras and each alone."""
-    from mvd_pipeline.train.probe import probe_run
+    from mvd_pipeline.runs.probe import probe_run
 
     report = probe_run(
         run,
@@ -419,7 +419,7 @@ def plot(
     out: Annotated[Path | None, typer.Option(help="PNG path [default: RUN/curves.png].")] = None,
 ):
     """Draw a run's learning curves (losses, NCE accuracy, returns) from its metrics.jsonl."""
-    from mvd_pipeline.train.plots import plot_run
+    from mvd_pipeline.runs.plots import plot_run
 
     typer.echo(plot_run(run, out))
 
@@ -443,7 +443,7 @@ def tasks():
 )
 def reproduce(ctx: typer.Context):
     """Run Table 1's cells under a profile and write its tables and figures (`mvd reproduce --help`)."""
-    from mvd_pipeline.reproduce.__main__ import main as run_reproduce
+    from mvd_pipeline.stages.reproduce.__main__ import main as run_reproduce
 
     raise typer.Exit(code=run_reproduce(list(ctx.args)))  # its own parser reads each option once
 

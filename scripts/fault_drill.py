@@ -283,7 +283,7 @@ def drill(work: Path) -> None:
         "--no-progress",
         "--cells",
         "pendulum_dual_dreamer",
-        module="mvd_pipeline.reproduce",
+        module="mvd_pipeline.stages.reproduce",
     )
     wait_until(lambda: any(len(rows(p.parent)) >= 2 for p in results.rglob("pretrain/metrics.jsonl")), proc)
     code, stderr, orphans = stop(proc, signal.SIGTERM, group=False)

@@ -15,9 +15,9 @@ from pathlib import Path
 import pytest
 from conftest import REPO, one_line_error
 
-from mvd_pipeline.data.collect import CollectConfig, collect
 from mvd_pipeline.data.writer import read_info, spool_dir, spooled_files
-from mvd_pipeline.train.checkpoint import list_checkpoints, load_checkpoint
+from mvd_pipeline.runs.checkpoint import list_checkpoints, load_checkpoint
+from mvd_pipeline.stages.collect import CollectConfig, collect
 
 pytestmark = pytest.mark.slow  # real processes signalled, killed and locked out
 
@@ -224,7 +224,7 @@ def test_sigterm_to_reproduce_stops_its_stages(tmp_path):
         [
             sys.executable,
             "-m",
-            "mvd_pipeline.reproduce",
+            "mvd_pipeline.stages.reproduce",
             "--profile",
             "smoke",
             "--jobs",

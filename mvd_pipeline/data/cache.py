@@ -40,29 +40,32 @@ stage) without decoding anything; once the same episode has been written to the 
 from __future__ import annotations
 
 import fcntl
-import hashlib
 import json
 import os
 import shutil
 import time
-from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from mvd_pipeline.atomic import write_text_atomic
-from mvd_pipeline.data.features import ACTION, DONE, REWARD, TRUNCATED, image_key, views_of
-from mvd_pipeline.data.writer import check_metadata, is_lerobot_dataset, read_info, sidecar
-from mvd_pipeline.envs.base import IMAGE_SIZE, model_image_size
+from mvd_pipeline.data.decode import (
+    CACHE_FORMAT,
+    DatasetSource,
+    EpisodeReader,
+    config_key,
+    dataset_image_size,
+    episode_digest,
+    read_source,
+    to_square,
+)
+from mvd_pipeline.data.features import views_of
+from mvd_pipeline.data.location import open_dataset
+from mvd_pipeline.data.writer import sidecar
 from mvd_pipeline.errors import UserError
+from mvd_pipeline.image_size import IMAGE_SIZE, check_image_size
 
-CACHE_FORMAT = 1
-DEFAULT_IMAGE_SIZE = IMAGE_SIZE
-MIN_IMAGE_SIZE = 16
-TOLERANCE_S = 1e-4  # lerobot's default timestamp tolerance
-_DECODE_CHUNK = 256  # frames decoded (and resized) at a time
 _COMMIT_FRAMES = 20_000  # a long build commits (fsync + manifest) at least this often: a kill keeps the rest
 _FILES = {  # file name -> dtype
     "images.u8": np.uint8,
@@ -71,459 +74,6 @@ _FILES = {  # file name -> dtype
     "done.u8": np.uint8,
     "truncated.u8": np.uint8,
 }
-
-
-# ------------------------------------------------------------------------------------------------
-# Finding the dataset
-
-
-def open_dataset(spec: str | Path, root: str | Path = "datasets") -> Path:
-    """A LeRobot dataset folder from a local path or a Hub repo id `USER/NAME`.
-
-    A path that holds `meta/info.json` is used as it is; otherwise `spec` is taken as a repo id and
-    the dataset is `ROOT/USER/NAME`, pulled from the Hub into it when not present (offline this is
-    the one-line error of `mvd pull`).
-    """
-    path = Path(spec).expanduser()
-    if is_lerobot_dataset(path):
-        return path
-    if isinstance(spec, str) and is_lerobot_dataset(Path(root) / spec):
-        return Path(root) / spec
-    if path.exists():
-        raise UserError(
-            f"{path} is not a LeRobot dataset (no meta/info.json); pass a dataset folder or a Hub repo id USER/NAME"
-        )
-    from mvd_pipeline.data.collect import _REPO_ID
-    from mvd_pipeline.data.hub import pull_dataset
-
-    if not isinstance(spec, str) or not _REPO_ID.match(spec):
-        raise UserError(
-            f"dataset {str(spec)!r} not found: it is neither a folder nor a Hub repo id USER/NAME; check the path"
-        )
-    return pull_dataset(spec, root)
-
-
-def check_image_size(image_size) -> int:
-    """The model's image size as one int (square images), or a UserError saying why not."""
-    if isinstance(image_size, (tuple, list)):
-        if len(image_size) != 2 or image_size[0] != image_size[1]:
-            raise UserError(
-                f"image size {tuple(image_size)} is not square; the world model needs square "
-                "images, pass one number such as 64"
-            )
-        image_size = image_size[0]
-    if isinstance(image_size, bool) or not isinstance(image_size, (int, np.integer)):
-        raise UserError(f"image size must be a whole number of pixels, not {image_size!r}; use e.g. 64")
-    if image_size < MIN_IMAGE_SIZE:
-        raise UserError(f"image size {image_size} is too small (the minimum is {MIN_IMAGE_SIZE} pixels); use e.g. 64")
-    return int(image_size)
-
-
-def _camera_shape(features: dict, view: str, dataset_name: str) -> tuple[int, int]:
-    """(height, width) of a camera feature stored HWC or CHW; a UserError if it is no usable RGB image."""
-    shape = tuple(features[image_key(view)]["shape"])
-    names = features[image_key(view)].get("names") or ["height", "width", "channels"]
-    if len(shape) != 3:
-        raise UserError(f"camera {view} of {dataset_name} has shape {shape}, not (H, W, 3); it cannot be used")
-    if list(names)[:1] == ["channels"] or (shape[0] == 3 and shape[2] != 3):
-        shape = (shape[1], shape[2], shape[0])
-    if shape[2] != 3:
-        raise UserError(f"camera {view} of {dataset_name} has {shape[2]} channels, not 3 (RGB); choose other --views")
-    if min(shape[0], shape[1]) < MIN_IMAGE_SIZE:
-        raise UserError(
-            f"camera {view} of {dataset_name} is {shape[0]}x{shape[1]}, smaller than "
-            f"{MIN_IMAGE_SIZE} pixels; it cannot be used"
-        )
-    return int(shape[0]), int(shape[1])
-
-
-def dataset_image_size(dataset: Path, views: list[str] | None = None) -> int:
-    """The size a model trains at on this dataset: its cameras' own (square, the same for every chosen
-    view, and one the model's convolutions take), else the paper's 64 (frames are then resized)."""
-    features = read_info(dataset)["features"]
-    shapes = {_camera_shape(features, v, dataset.name) for v in views or views_of(features) if image_key(v) in features}
-    if len(shapes) == 1:
-        ((h, w),) = shapes
-        if h == w and model_image_size(int(h)):
-            return int(h)
-    return IMAGE_SIZE
-
-
-# ------------------------------------------------------------------------------------------------
-# What a dataset holds
-
-
-@dataclass
-class _Source:
-    """The parts of a dataset the cache depends on, read from its metadata (no frames decoded)."""
-
-    path: Path
-    info: dict
-    views: list[str]
-    episodes: list[dict]  # rows of meta/episodes (stats columns included), in episode order
-    fingerprints: list[str]
-    action_dim: int
-    source_shapes: dict[str, tuple[int, int]]  # view -> (H, W) on disk
-    config: dict  # everything the cache layout depends on, besides the episodes
-
-    @property
-    def fps(self) -> float:
-        return float(self.info["fps"])
-
-    def stored_as(self, view: str) -> str:
-        return self.info["features"][image_key(view)]["dtype"]
-
-
-def _fingerprint_columns(columns: list[str], views: list[str]) -> list[str]:
-    keep = []
-    relevant = [image_key(v) for v in views] + [ACTION, REWARD, DONE, TRUNCATED]
-    for c in columns:
-        if c in (
-            "episode_index",
-            "length",
-            "dataset_from_index",
-            "dataset_to_index",
-            "data/chunk_index",
-            "data/file_index",
-        ):
-            keep.append(c)
-        elif c.startswith("videos/") and any(c.startswith(f"videos/{k}/") for k in relevant):
-            keep.append(c)
-        elif (
-            c.startswith("stats/")
-            and any(c.startswith(f"stats/{k}/") for k in relevant)
-            and c.rsplit("/", 1)[1] in ("min", "max", "mean", "std", "count")
-        ):
-            keep.append(c)
-    return keep
-
-
-def _read_source(path: Path, views: list[str] | None, image_size: int) -> _Source:
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    if not is_lerobot_dataset(path):
-        raise UserError(f"{path} is not a LeRobot dataset (no meta/info.json); pass a dataset folder")
-    check_metadata(path)
-    info = read_info(path)
-    features = info["features"]
-    fps = float(info["fps"])
-    available = views_of(features)
-    if not available:
-        raise UserError(
-            f"{path} has no camera (no observation.images.* feature); the world model needs at least one view"
-        )
-    if views is None:
-        chosen = list(available)
-    else:
-        if isinstance(views, str):
-            views = [v for v in views.split(",") if v]
-        chosen = list(views)
-        unknown = [v for v in chosen if v not in available]
-        if unknown:
-            raise UserError(
-                f"unknown view(s) {', '.join(unknown)} for {path.name}; its cameras are {', '.join(available)}"
-            )
-        if len(set(chosen)) != len(chosen) or not chosen:
-            raise UserError(
-                f"views {chosen} must name each camera once, at least one; its cameras are {', '.join(available)}"
-            )
-    if ACTION not in features:
-        raise UserError(f"{path} has no 'action' feature; the world model needs the actions")
-    action_dim = int(np.prod(features[ACTION]["shape"]))
-    shapes = {v: _camera_shape(features, v, path.name) for v in chosen}
-
-    files = sorted((path / "meta" / "episodes").glob("*/*.parquet"))
-    episodes: list[dict] = []
-    for f in files:
-        try:
-            table = pq.read_table(f)
-        except (OSError, pa.ArrowException) as e:
-            raise _corrupt(f, e) from e
-        cols = _fingerprint_columns(table.column_names, chosen)
-        episodes.extend(table.select(cols).to_pylist())
-    total = int(info.get("total_episodes", len(episodes)))
-    if len(episodes) < total:
-        raise UserError(
-            f"{path} lists {total} episodes in meta/info.json but meta/episodes holds "
-            f"{len(episodes)}; the dataset is incomplete, re-download or re-collect it"
-        )
-    episodes = sorted(episodes, key=lambda e: e["episode_index"])[:total]
-    if [e["episode_index"] for e in episodes] != list(range(len(episodes))):
-        raise UserError(
-            f"{path}: episode indices in meta/episodes are not 0..{len(episodes) - 1}; the dataset is damaged"
-        )
-    fingerprints = [
-        hashlib.sha1(json.dumps(e, sort_keys=True, default=str).encode()).hexdigest()[:20] for e in episodes
-    ]
-    config = {
-        "format": CACHE_FORMAT,
-        "fps": fps,
-        "views": chosen,
-        "image_size": image_size,
-        "features": {
-            k: {"dtype": features[k]["dtype"], "shape": list(features[k]["shape"])}
-            for k in [image_key(v) for v in chosen] + [ACTION, REWARD, DONE, TRUNCATED]
-            if k in features
-        },
-    }
-    return _Source(
-        path=path,
-        info=info,
-        views=chosen,
-        episodes=episodes,
-        fingerprints=fingerprints,
-        action_dim=action_dim,
-        source_shapes=shapes,
-        config=config,
-    )
-
-
-def _config_key(config: dict) -> str:
-    return hashlib.sha1(json.dumps(config, sort_keys=True).encode()).hexdigest()[:12]
-
-
-def _corrupt(file: Path, error: BaseException) -> UserError:
-    cause = str(error).splitlines()[0] if str(error) else type(error).__name__
-    return UserError(
-        f"cannot read {file}: {type(error).__name__}: {cause[:200]}; the file is corrupt or "
-        "truncated, re-download or re-collect the dataset"
-    )
-
-
-def _to_square(frames_hwc: np.ndarray, size: int) -> np.ndarray:
-    """(L, H, W, 3) uint8 -> (L, S, S, 3): centre-crop to square if needed, then cv2 INTER_AREA to S."""
-    import cv2
-
-    _, h, w, _ = frames_hwc.shape
-    if h != w:
-        m = min(h, w)
-        top, left = (h - m) // 2, (w - m) // 2
-        frames_hwc = frames_hwc[:, top : top + m, left : left + m]
-    if frames_hwc.shape[1] == size:
-        return frames_hwc
-    return np.stack(
-        [cv2.resize(np.ascontiguousarray(f), (size, size), interpolation=cv2.INTER_AREA) for f in frames_hwc]
-    )
-
-
-def _column_array(column, length: int) -> np.ndarray:
-    """A parquet column as (length, k): lerobot stores (1,)-shaped features as scalars, others as lists."""
-    import pyarrow as pa
-    import pyarrow.compute as pc
-
-    if isinstance(column, pa.ChunkedArray):
-        column = column.combine_chunks()
-    while (
-        pa.types.is_list(column.type) or pa.types.is_fixed_size_list(column.type) or pa.types.is_large_list(column.type)
-    ):
-        column = pc.list_flatten(column)
-    return column.to_numpy(zero_copy_only=False).reshape(length, -1)
-
-
-def _digest(action: np.ndarray, reward: np.ndarray) -> str:
-    h = hashlib.sha1(np.ascontiguousarray(action, np.float32).tobytes())
-    h.update(np.ascontiguousarray(reward, np.float32).tobytes())
-    return h.hexdigest()[:20]
-
-
-# ------------------------------------------------------------------------------------------------
-# Decoding episodes through lerobot's reading path
-
-
-class _EpisodeReader:
-    """Yields decoded episodes (images (L, V, 3, S, S) uint8 plus the row arrays) of one dataset."""
-
-    def __init__(self, source: _Source, image_size: int):
-        self.source = source
-        self.size = image_size
-        self._decode_pool = ThreadPoolExecutor(max_workers=max(1, min(len(source.views), 2)))
-        self._data_file: Path | None = None
-        self._pending: dict[int, list] = {}  # episode -> row tables read ahead from the open file
-
-    def close(self) -> None:
-        self._decode_pool.shutdown(wait=True)
-        try:
-            from lerobot.datasets.video_utils import _default_decoder_cache
-
-            _default_decoder_cache.clear()  # lerobot keeps decoders (and their files) open otherwise
-        except ImportError:
-            pass
-
-    # -- rows from parquet ------------------------------------------------------------------------
-
-    def _columns(self) -> list[str]:
-        features = self.source.info["features"]
-        cols = ["episode_index", "frame_index", "timestamp", ACTION]
-        cols += [k for k in (REWARD, DONE, TRUNCATED) if k in features]
-        cols += [image_key(v) for v in self.source.views if self.source.stored_as(v) == "image"]
-        return cols
-
-    def _rows(self, ep: int):
-        """The rows of episode `ep` as one pyarrow table (streaming through its data file)."""
-        import pyarrow as pa
-        import pyarrow.compute as pc
-        import pyarrow.parquet as pq
-
-        meta = self.source.episodes[ep]
-        file = self.source.path / self.source.info["data_path"].format(
-            chunk_index=meta["data/chunk_index"], file_index=meta["data/file_index"]
-        )
-        if file != self._data_file:
-            self._data_file, self._pending = file, {}
-            try:
-                self._pf = pq.ParquetFile(file)
-                self._groups = iter(range(self._pf.metadata.num_row_groups))
-            except (OSError, pa.ArrowException) as e:
-                raise _corrupt(file, e) from e
-        length = int(meta["length"])
-        while sum(len(t) for t in self._pending.get(ep, [])) < length:
-            group = next(self._groups, None)
-            if group is None:
-                break
-            try:
-                if not self._group_may_hold(group, ep):
-                    continue
-                table = self._pf.read_row_group(group, columns=self._columns())
-            except (OSError, pa.ArrowException) as e:
-                raise _corrupt(file, e) from e
-            index = table.column("episode_index").to_numpy()
-            for e in np.unique(index):
-                if int(e) >= ep:
-                    self._pending.setdefault(int(e), []).append(
-                        table.filter(pc.equal(table.column("episode_index"), e))
-                    )
-        parts = self._pending.pop(ep, [])
-        table = pa.concat_tables(parts) if parts else None
-        if table is None or len(table) != length:
-            got = 0 if table is None else len(table)
-            raise UserError(
-                f"cannot read episode {ep} from {file}: {got} rows found, meta/episodes says "
-                f"{length}; the file is truncated or does not match, re-download or re-collect "
-                "the dataset"
-            )
-        return file, table
-
-    def _group_may_hold(self, group: int, ep: int) -> bool:
-        rg = self._pf.metadata.row_group(group)
-        names = [rg.column(i).path_in_schema for i in range(rg.num_columns)]
-        if "episode_index" not in names:
-            return True
-        stats = rg.column(names.index("episode_index")).statistics
-        if stats is None or not stats.has_min_max:
-            return True
-        return stats.max >= ep  # episodes are in order: groups wholly before `ep` are skipped
-
-    # -- frames -------------------------------------------------------------------------------------
-
-    def _video_chunks(self, ep: int, view: str, timestamps: np.ndarray):
-        """(n, H, W, 3) uint8 pieces of one episode's frames, decoded by lerobot (all timestamps of a
-        piece at once), so that a long episode of large frames is never whole in RAM."""
-        from lerobot.datasets.video_utils import decode_video_frames
-
-        key = image_key(view)
-        meta = self.source.episodes[ep]
-        file = self.source.path / self.source.info["video_path"].format(
-            video_key=key, chunk_index=meta[f"videos/{key}/chunk_index"], file_index=meta[f"videos/{key}/file_index"]
-        )
-        if not file.is_file():
-            raise UserError(f"video file {file} of episode {ep} is missing; re-download or re-collect the dataset")
-        shifted = (float(meta[f"videos/{key}/from_timestamp"]) + timestamps.astype(np.float64)).tolist()
-        for i in range(0, len(shifted), _DECODE_CHUNK):
-            part = shifted[i : i + _DECODE_CHUNK]
-            try:
-                frames = decode_video_frames(file, part, TOLERANCE_S, None, return_uint8=True)
-            except UserError:
-                raise
-            except Exception as e:  # noqa: BLE001 - a truncated/corrupt mp4 fails in many ways
-                raise _corrupt(file, e) from e
-            if len(frames) != len(part):
-                raise _corrupt(file, ValueError(f"{len(frames)} frames decoded for {len(part)} rows"))
-            yield frames.numpy().transpose(0, 2, 3, 1)  # lerobot gives (n, 3, H, W)
-
-    def _png_chunks(self, file: Path, table, view: str):
-        import datasets
-
-        decoder = datasets.Image()  # the feature lerobot's hf_dataset decodes image columns with
-        column = table.column(image_key(view))
-        for i in range(0, len(table), _DECODE_CHUNK):
-            try:
-                yield np.stack(
-                    [
-                        np.asarray(decoder.decode_example(item).convert("RGB"), dtype=np.uint8)
-                        for item in column.slice(i, _DECODE_CHUNK).to_pylist()
-                    ]
-                )
-            except Exception as e:  # noqa: BLE001 - PIL raises several types for a broken PNG
-                raise _corrupt(file, e) from e
-
-    def read(self, ep: int) -> dict:
-        """Episode `ep`: images (L, V, 3, S, S) uint8, action (L, A), reward, done, truncated (L,)."""
-        file, table = self._rows(ep)
-        length = len(table)
-        features = self.source.info["features"]
-        frame_index = table.column("frame_index").to_numpy()
-        if not np.array_equal(frame_index, np.arange(length)):
-            raise UserError(
-                f"episode {ep} in {file} has frame indices that are not 0..{length - 1}; the dataset is damaged"
-            )
-        timestamps = table.column("timestamp").to_numpy()
-
-        images = np.empty((length, len(self.source.views), 3, self.size, self.size), np.uint8)
-
-        def one_view(j: int, view: str) -> None:
-            if self.source.stored_as(view) == "video":
-                chunks = self._video_chunks(ep, view, timestamps)
-            else:
-                chunks = self._png_chunks(file, table, view)
-            done = 0
-            for frames in chunks:
-                if frames.shape[1:3] != self.source.source_shapes[view]:
-                    raise UserError(
-                        f"camera {view} of episode {ep} decodes to {frames.shape[1]}x"
-                        f"{frames.shape[2]}, meta/info.json says {self.source.source_shapes[view]}; "
-                        "the dataset is damaged"
-                    )
-                n = len(frames)
-                images[done : done + n, j] = _to_square(frames, self.size).transpose(0, 3, 1, 2)
-                done += n
-
-        list(self._decode_pool.map(one_view, range(len(self.source.views)), self.source.views))
-
-        def column(name, dtype, width=None):
-            if name not in features:
-                return np.zeros((length,) if width is None else (length, width), dtype)
-            values = _column_array(table.column(name), length).astype(dtype)
-            return values if width is not None else values[:, 0]
-
-        return {
-            "images": images,
-            "action": column(ACTION, np.float32, self.source.action_dim),
-            "reward": column(REWARD, np.float32),
-            "done": column(DONE, np.uint8),
-            "truncated": column(TRUNCATED, np.uint8),
-        }
-
-    def read_rows_only(self, ep: int) -> tuple[np.ndarray, np.ndarray]:
-        """Actions and rewards of episode `ep` (no image decoding): used to recognise appended episodes."""
-        import pyarrow.parquet as pq
-
-        meta = self.source.episodes[ep]
-        file = self.source.path / self.source.info["data_path"].format(
-            chunk_index=meta["data/chunk_index"], file_index=meta["data/file_index"]
-        )
-        cols = [ACTION] + ([REWARD] if REWARD in self.source.info["features"] else [])
-        try:
-            table = pq.read_table(file, columns=cols, filters=[("episode_index", "=", ep)])
-        except Exception as e:  # noqa: BLE001
-            raise _corrupt(file, e) from e
-        action = _column_array(table.column(ACTION), len(table)).astype(np.float32)
-        reward = (
-            _column_array(table.column(REWARD), len(table))[:, 0].astype(np.float32)
-            if REWARD in cols
-            else np.zeros(len(table), np.float32)
-        )
-        return action, reward
 
 
 # ------------------------------------------------------------------------------------------------
@@ -575,7 +125,7 @@ class EpisodeCache:
         cls,
         dataset: str | Path,
         views: list[str] | str | None = None,
-        image_size=DEFAULT_IMAGE_SIZE,
+        image_size=IMAGE_SIZE,
         *,
         root: str | Path = "datasets",
         cache_dir: str | Path | None = None,
@@ -594,7 +144,7 @@ class EpisodeCache:
         """
         size = check_image_size(image_size)
         path = open_dataset(dataset, root)
-        source = _read_source(path, views, size)
+        source = read_source(path, views, size)
         if len(source.views) < min_views:
             available = views_of(source.info["features"])
             raise UserError(
@@ -612,7 +162,7 @@ class EpisodeCache:
             raise UserError(
                 f"cannot write the episode cache at {base}: {e.strerror}; pass a writable cache_dir (--cache-dir)"
             ) from e
-        directory = base / f"v{len(source.views)}-{size}px-{_config_key(source.config)}"
+        directory = base / f"v{len(source.views)}-{size}px-{config_key(source.config)}"
         with _locked(base):
             for stale in base.glob("*.building-*"):
                 shutil.rmtree(stale, ignore_errors=True)
@@ -660,7 +210,7 @@ class EpisodeCache:
         return sum(1 for e in manifest["episodes"] if e["source"] == "dataset")
 
     @staticmethod
-    def _matching_prefix(manifest: dict, source: _Source) -> int:
+    def _matching_prefix(manifest: dict, source: DatasetSource) -> int:
         """How many leading cached episodes are the dataset's first episodes, unchanged.
 
         Appended episodes (from `append_episode`) count once the dataset holds them; they are
@@ -678,9 +228,9 @@ class EpisodeCache:
                 else:
                     if int(entry["length"]) != int(source.episodes[i]["length"]):
                         break
-                    reader = reader or _EpisodeReader(source, manifest["config"]["image_size"])
+                    reader = reader or EpisodeReader(source, manifest["config"]["image_size"])
                     action, reward = reader.read_rows_only(i)
-                    if _digest(action, reward) != entry["digest"]:
+                    if episode_digest(action, reward) != entry["digest"]:
                         break
                 keep += 1
         finally:
@@ -689,7 +239,7 @@ class EpisodeCache:
         return keep
 
     @classmethod
-    def _new_manifest(cls, source: _Source, size: int) -> dict:
+    def _new_manifest(cls, source: DatasetSource, size: int) -> dict:
         v, a = len(source.views), source.action_dim
         return {
             "format": CACHE_FORMAT,
@@ -713,7 +263,7 @@ class EpisodeCache:
         }
 
     @classmethod
-    def _build(cls, directory: Path, source: _Source, size: int, progress: bool) -> None:
+    def _build(cls, directory: Path, source: DatasetSource, size: int, progress: bool) -> None:
         """Decode the whole dataset into a staging folder, then swap it in (the old one stays till then)."""
         staging = directory.with_name(directory.name + f".building-{os.getpid()}")
         shutil.rmtree(staging, ignore_errors=True)
@@ -732,7 +282,9 @@ class EpisodeCache:
         os.replace(staging, directory)
 
     @classmethod
-    def _extend(cls, directory: Path, manifest: dict, source: _Source, size: int, progress: bool, keep: int) -> None:
+    def _extend(
+        cls, directory: Path, manifest: dict, source: DatasetSource, size: int, progress: bool, keep: int
+    ) -> None:
         """Keep the first `keep` episodes, adopt recognised appended ones, decode the dataset's new ones."""
         changed = False
         for i in range(keep):
@@ -751,7 +303,7 @@ class EpisodeCache:
 
     @classmethod
     def _decode_into(
-        cls, directory: Path, manifest: dict, source: _Source, size: int, progress: bool, first: int
+        cls, directory: Path, manifest: dict, source: DatasetSource, size: int, progress: bool, first: int
     ) -> None:
         from rich.progress import (
             BarColumn,
@@ -774,7 +326,7 @@ class EpisodeCache:
                 f"{'; non-square frames centre-cropped first' if crop else ''}, cv2 INTER_AREA)"
             )
         files = {name: open(directory / name, "r+b") for name in _FILES}
-        reader = _EpisodeReader(source, size)
+        reader = EpisodeReader(source, size)
         bar = Progress(
             TextColumn("[bold]decoding {task.fields[name]}"),
             BarColumn(),
@@ -808,7 +360,7 @@ class EpisodeCache:
                             "length": length,
                             "source": "dataset",
                             "fingerprint": source.fingerprints[ep],
-                            "digest": _digest(data["action"], data["reward"]),
+                            "digest": episode_digest(data["action"], data["reward"]),
                         }
                     )
                     manifest["num_frames"] = int(manifest["num_frames"]) + length
@@ -970,7 +522,7 @@ class EpisodeCache:
                     f"camera {v} of the episode must be ({length}, H, W, 3) uint8, not {img.shape} {img.dtype}"
                 )
             if img.shape[1:3] != (size, size):
-                img = _to_square(img, size)
+                img = to_square(img, size)
             frames.append(img.transpose(0, 3, 1, 2))
         images = np.ascontiguousarray(np.stack(frames, axis=1))
         reward = np.asarray(record.reward, np.float32).reshape(length)
@@ -998,7 +550,12 @@ class EpisodeCache:
                     f.seek(0, os.SEEK_END)
                     f.write(np.ascontiguousarray(data).data)
                 manifest["episodes"].append(
-                    {"length": length, "source": "appended", "fingerprint": None, "digest": _digest(action, reward)}
+                    {
+                        "length": length,
+                        "source": "appended",
+                        "fingerprint": None,
+                        "digest": episode_digest(action, reward),
+                    }
                 )
                 manifest["num_frames"] = n + length
                 self._commit(self.directory, manifest, files)
@@ -1043,11 +600,4 @@ def split_episodes(n: int, holdout_fraction: float = 0.1, seed: int = 0) -> tupl
     return sorted(int(i) for i in order[k:]), sorted(int(i) for i in order[:k])
 
 
-__all__ = [
-    "EpisodeCache",
-    "open_dataset",
-    "split_episodes",
-    "check_image_size",
-    "dataset_image_size",
-    "DEFAULT_IMAGE_SIZE",
-]
+__all__ = ["EpisodeCache", "dataset_image_size", "split_episodes"]

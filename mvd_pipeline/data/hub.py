@@ -13,25 +13,12 @@ from pathlib import Path
 
 from mvd_pipeline.atomic import write_json_atomic
 from mvd_pipeline.data.features import views_of
+from mvd_pipeline.data.location import dataset_path, local_dataset
 from mvd_pipeline.data.writer import check_metadata, is_lerobot_dataset, read_info, sidecar, spool_dir, spooled_files
 from mvd_pipeline.errors import UserError
 
 PROVENANCE = "meta/mvd_provenance.json"  # our collection log inside the dataset (lerobot ignores it)
 PAPER = "Kinose et al., Multi-View Dreaming: Multi-View World Model with Contrastive Learning (2022)"
-
-
-def resolve_dataset_dir(root: Path | str, repo_id: str | None = None) -> Path:
-    """A dataset folder given either itself or a datasets root plus `USER/NAME`."""
-    root = Path(root)
-    if is_lerobot_dataset(root):
-        return root
-    if repo_id and is_lerobot_dataset(root / repo_id):
-        return root / repo_id
-    where = root / repo_id if repo_id else root
-    raise UserError(
-        f"{where} is not a LeRobot dataset (no meta/info.json); pass the dataset folder "
-        "or the datasets root with --repo-id USER/NAME"
-    )
 
 
 def read_provenance(path: Path) -> list[dict]:
@@ -105,7 +92,7 @@ def _network_error(action: str, error: Exception) -> UserError:
 
 def push_dataset(root: Path | str, repo_id: str, private: bool = False) -> str:
     """Upload a local dataset with lerobot's `push_to_hub` and a card that says what it holds."""
-    path = resolve_dataset_dir(root, repo_id)
+    path = local_dataset(root, repo_id)
     if spooled_files(spool_dir(path)) or sidecar(path, "txn").exists():
         raise UserError(
             f"{path} has unfinished writes from an interrupted run; run the same `mvd collect` "
@@ -139,8 +126,6 @@ def push_dataset(root: Path | str, repo_id: str, private: bool = False) -> str:
 
 def pull_dataset(repo_id: str, root: Path | str = "datasets") -> Path:
     """Download a Hub dataset into `ROOT/USER/NAME` (into a temp folder first, then renamed)."""
-    from mvd_pipeline.data.collect import dataset_path
-
     path = dataset_path(root, repo_id)
     if is_lerobot_dataset(path):
         return path  # already here: reading it needs no network

@@ -18,11 +18,11 @@ from __future__ import annotations
 import numbers
 from collections.abc import Sequence
 
-from mvd_pipeline.envs.base import IMAGE_SIZE, MultiViewEnv, StepResult, TaskSpec, model_image_size
+from mvd_pipeline.envs.base import MultiViewEnv, StepResult, TaskSpec
 from mvd_pipeline.errors import UserError
+from mvd_pipeline.image_size import IMAGE_SIZE
 
 __all__ = [
-    "IMAGE_SIZE",
     "TASKS",
     "TASK_SIMULATOR",
     "MultiViewEnv",
@@ -30,7 +30,6 @@ __all__ = [
     "TaskSpec",
     "get_task_spec",
     "make_env",
-    "model_image_size",
     "resolve_views",
 ]
 

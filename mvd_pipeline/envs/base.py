@@ -12,13 +12,6 @@ from typing import Protocol
 
 import numpy as np
 
-IMAGE_SIZE = 64  # the paper's: every task renders 64x64 unless a dataset says otherwise
-
-
-def model_image_size(size: int) -> bool:
-    """Whether the world model's convolutions take `size` as it is (4 * 2^k >= 16: 16, 32, 64, 128, ...)."""
-    return size >= 16 and size & (size - 1) == 0
-
 
 @dataclass(frozen=True)
 class TaskSpec:

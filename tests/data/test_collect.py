@@ -11,12 +11,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mvd_pipeline.data.collect import CollectConfig, collect
 from mvd_pipeline.data.writer import read_info, spool_dir, spooled_files
 from mvd_pipeline.envs import make_env
 from mvd_pipeline.errors import UserError
-from mvd_pipeline.policies import RandomPolicy
-from mvd_pipeline.rollout import play_episode
+from mvd_pipeline.stages.collect import CollectConfig, collect
+from mvd_pipeline.stages.policies import RandomPolicy
+from mvd_pipeline.stages.rollout import play_episode
 
 pytestmark = pytest.mark.slow  # end to end through simulators and the dataset writer
 

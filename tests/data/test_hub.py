@@ -4,9 +4,9 @@ import httpx
 import pytest
 
 from mvd_pipeline.data import hub
-from mvd_pipeline.data.collect import CollectConfig, collect
 from mvd_pipeline.data.writer import spool_dir
 from mvd_pipeline.errors import UserError
+from mvd_pipeline.stages.collect import CollectConfig, collect
 
 
 @pytest.fixture(scope="module")

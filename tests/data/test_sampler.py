@@ -23,9 +23,10 @@ import pytest
 import torch
 
 import mvd_pipeline.data.cache as cache_mod
-from mvd_pipeline.data.cache import EpisodeCache, open_dataset, split_episodes
+from mvd_pipeline.data.cache import EpisodeCache, split_episodes
 from mvd_pipeline.data.episodes import EpisodeRecord
 from mvd_pipeline.data.features import dataset_features, image_key
+from mvd_pipeline.data.location import open_dataset
 from mvd_pipeline.data.sampler import SequenceSampler, time_one_batch
 from mvd_pipeline.errors import UserError
 
@@ -114,13 +115,13 @@ def handmade_cache(handmade) -> EpisodeCache:
 
 def _count_decodes(monkeypatch) -> list[int]:
     seen: list[int] = []
-    original = cache_mod._EpisodeReader.read
+    original = cache_mod.EpisodeReader.read
 
     def read(self, ep):
         seen.append(ep)
         return original(self, ep)
 
-    monkeypatch.setattr(cache_mod._EpisodeReader, "read", read)
+    monkeypatch.setattr(cache_mod.EpisodeReader, "read", read)
     return seen
 
 
@@ -130,7 +131,7 @@ def _count_decodes(monkeypatch) -> list[int]:
 
 @pytest.fixture(scope="module")
 def pendulum(tmp_path_factory):
-    from mvd_pipeline.data.collect import CollectConfig, collect
+    from mvd_pipeline.stages.collect import CollectConfig, collect
 
     root = tmp_path_factory.mktemp("collected")
     paths = {}
@@ -172,8 +173,8 @@ def test_cache_layout_and_metadata(handmade_cache):
 
 def test_png_images_in_the_cache_equal_the_simulator_frames_exactly(pendulum):
     from mvd_pipeline.envs import make_env
-    from mvd_pipeline.policies import RandomPolicy
-    from mvd_pipeline.rollout import play_episode
+    from mvd_pipeline.stages.policies import RandomPolicy
+    from mvd_pipeline.stages.rollout import play_episode
 
     c = EpisodeCache.load_or_build(pendulum[False], progress=False)
     env = make_env("pendulum_dual", episode_steps=20)
@@ -220,7 +221,7 @@ def test_cache_extends_when_episodes_are_added_decoding_only_the_new_ones(tmp_pa
 
 
 def test_cache_extends_when_collect_appends(pendulum, tmp_path, monkeypatch):
-    from mvd_pipeline.data.collect import CollectConfig, collect
+    from mvd_pipeline.stages.collect import CollectConfig, collect
 
     root = tmp_path / "root"
     shutil.copytree(pendulum[False], root / "t" / "png")
@@ -335,13 +336,13 @@ def test_a_kill_mid_build_never_leaves_a_cache_that_looks_complete(tmp_path):
     script = textwrap.dedent(f"""
         import sys, time
         import mvd_pipeline.data.cache as m
-        original = m._EpisodeReader.read
+        original = m.EpisodeReader.read
         def slow(self, ep):
             if ep == 3:
                 print("mid", flush=True)
                 time.sleep(60)
             return original(self, ep)
-        m._EpisodeReader.read = slow
+        m.EpisodeReader.read = slow
         m.EpisodeCache.load_or_build({str(path)!r}, image_size=16, progress=False)
     """)
     proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True, cwd=REPO)

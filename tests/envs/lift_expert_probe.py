@@ -13,7 +13,7 @@ import numpy as np  # noqa: E402
 
 import mvd_pipeline  # noqa: E402,F401  (sets MUJOCO_GL before mujoco is imported)
 from mvd_pipeline.envs import make_env  # noqa: E402
-from mvd_pipeline.policies import make_policy  # noqa: E402
+from mvd_pipeline.stages.policies import make_policy  # noqa: E402
 
 
 def episode(env, policy, seed: int) -> dict:

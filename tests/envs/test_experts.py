@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 from conftest import one_line_error as _one_line_error
 
-from mvd_pipeline.data.collect import CollectConfig, collect
 from mvd_pipeline.data.hub import read_provenance
 from mvd_pipeline.envs import make_env
 from mvd_pipeline.errors import UserError
-from mvd_pipeline.policies import check_policy, make_policy
+from mvd_pipeline.stages.collect import CollectConfig, collect
+from mvd_pipeline.stages.policies import check_policy, make_policy
 
 LIFT_PROBE = Path(__file__).with_name("lift_expert_probe.py")
 SEEDS = (1_000_000, 1_000_001, 1_000_002)

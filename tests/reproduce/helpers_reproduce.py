@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mvd_pipeline.reproduce.layout import RunPaths
+from mvd_pipeline.stages.reproduce.layout import RunPaths
 
 
 def fake_score(cell: str, seed: int) -> float:

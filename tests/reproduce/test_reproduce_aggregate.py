@@ -7,7 +7,7 @@ import math
 import pytest
 
 from mvd_pipeline.atomic import write_json_atomic
-from mvd_pipeline.reproduce.aggregate import (
+from mvd_pipeline.stages.reproduce.aggregate import (
     CellResult,
     aggregate,
     curve_over_seeds,
@@ -17,8 +17,8 @@ from mvd_pipeline.reproduce.aggregate import (
     render_markdown,
     table_rows,
 )
-from mvd_pipeline.reproduce.cells import load_cells
-from mvd_pipeline.reproduce.layout import RunPaths
+from mvd_pipeline.stages.reproduce.cells import load_cells
+from mvd_pipeline.stages.reproduce.layout import RunPaths
 
 
 def test_mean_std_by_hand():

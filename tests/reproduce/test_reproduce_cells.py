@@ -7,7 +7,7 @@ from conftest import one_line_error
 
 from mvd_pipeline.config import find_recipe, load_recipe
 from mvd_pipeline.errors import UserError
-from mvd_pipeline.reproduce.cells import (
+from mvd_pipeline.stages.reproduce.cells import (
     METHODS,
     PAPER,
     ROWS,
@@ -78,7 +78,7 @@ def test_bad_input_is_one_line(call, needle):
 
 
 def test_entry_point_lists_cells_and_rejects_bad_input(capsys):
-    from mvd_pipeline.reproduce.__main__ import main
+    from mvd_pipeline.stages.reproduce.__main__ import main
 
     assert main(["--profile", "smoke", "--list", "--cells", "lift_*v2", "lift_dreamer"]) == 0
     listed = capsys.readouterr().out.splitlines()
@@ -96,7 +96,7 @@ def test_reproduce_is_a_command_of_the_main_cli(mvd):
 
 
 def test_a_profile_extends_a_size_recipe_and_never_sets_the_method(tmp_path, monkeypatch):
-    import mvd_pipeline.reproduce.cells as cells
+    import mvd_pipeline.stages.reproduce.cells as cells
 
     smoke = load_recipe("smoke")
     recipe = load_recipe(find_recipe(_write(tmp_path / "r.toml", resolve_cell("lift_dreamer", "smoke").recipe_toml)))

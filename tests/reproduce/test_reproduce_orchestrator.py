@@ -7,10 +7,10 @@ import sys
 
 import pytest
 
-from mvd_pipeline.reproduce.aggregate import aggregate
-from mvd_pipeline.reproduce.cells import load_cells
-from mvd_pipeline.reproduce.layout import RunPaths
-from mvd_pipeline.reproduce.orchestrator import Orchestrator
+from mvd_pipeline.stages.reproduce.aggregate import aggregate
+from mvd_pipeline.stages.reproduce.cells import load_cells
+from mvd_pipeline.stages.reproduce.layout import RunPaths
+from mvd_pipeline.stages.reproduce.orchestrator import Orchestrator
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
 from helpers_reproduce import FakeRunner, fake_score  # noqa: E402

@@ -20,7 +20,7 @@ def _reproduce(results: Path) -> list[str]:
     return [
         sys.executable,
         "-m",
-        "mvd_pipeline.reproduce",
+        "mvd_pipeline.stages.reproduce",
         "--profile",
         "smoke",
         "--jobs",

@@ -8,7 +8,7 @@ import torch
 from mvd_pipeline.config import load_recipe
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.models import Learner, build_agent
-from mvd_pipeline.train.checkpoint import (
+from mvd_pipeline.runs.checkpoint import (
     latest_checkpoint,
     list_checkpoints,
     load_checkpoint,

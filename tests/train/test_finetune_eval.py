@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mvd_pipeline.data.collect import CollectConfig, collect
-from mvd_pipeline.train.checkpoint import load_checkpoint
+from mvd_pipeline.runs.checkpoint import load_checkpoint
+from mvd_pipeline.stages.collect import CollectConfig, collect
 
 pytestmark = pytest.mark.slow  # end to end through simulators and training
 
@@ -230,9 +230,9 @@ def test_a_time_limit_stops_at_the_first_episode_end(pretrained, tmp_path, mvd):
 
 def test_eval_plays_baselines_on_the_same_seeds(pretrained, mvd, tmp_path):
     from mvd_pipeline.envs import make_env
-    from mvd_pipeline.policies import RandomPolicy
-    from mvd_pipeline.rollout import play_episode
-    from mvd_pipeline.train.evaluate import EVAL_SEED
+    from mvd_pipeline.stages.evaluate import EVAL_SEED
+    from mvd_pipeline.stages.policies import RandomPolicy
+    from mvd_pipeline.stages.rollout import play_episode
 
     _, run = pretrained
     result = mvd(

@@ -13,9 +13,9 @@ from pathlib import Path
 import pytest
 
 from mvd_pipeline.config import load_recipe
-from mvd_pipeline.data.collect import CollectConfig, collect
 from mvd_pipeline.errors import UserError
-from mvd_pipeline.train.checkpoint import latest_checkpoint, list_checkpoints, load_checkpoint
+from mvd_pipeline.runs.checkpoint import latest_checkpoint, list_checkpoints, load_checkpoint
+from mvd_pipeline.stages.collect import CollectConfig, collect
 
 pytestmark = pytest.mark.slow  # end to end through the CLI, subprocesses and training
 
@@ -189,7 +189,7 @@ def test_two_gloo_processes_keep_the_same_weights(pendulum, tmp_path):
 
 def test_non_finite_loss_stops_naming_the_term_and_keeps_the_checkpoint(pendulum, tmp_path, monkeypatch):
     from mvd_pipeline.models import Learner
-    from mvd_pipeline.train.pretrain import pretrain
+    from mvd_pipeline.stages.pretrain import pretrain
 
     real_update = Learner.update
     calls = {"n": 0}

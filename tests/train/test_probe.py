@@ -12,7 +12,7 @@ import torch
 from mvd_pipeline.config import load_recipe
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.models import build_agent
-from mvd_pipeline.train.probe import (
+from mvd_pipeline.runs.probe import (
     cross_validated_r2,
     episode_features,
     fit_and_score,
@@ -142,8 +142,8 @@ def test_the_camera_that_shows_the_state_probes_it_better(method):
 
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory) -> tuple[Path, Path]:
-    from mvd_pipeline.data.collect import CollectConfig, collect
-    from mvd_pipeline.train.pretrain import pretrain
+    from mvd_pipeline.stages.collect import CollectConfig, collect
+    from mvd_pipeline.stages.pretrain import pretrain
 
     root = tmp_path_factory.mktemp("probe")
     dataset = collect(
@@ -221,7 +221,7 @@ def test_mvd_probe_prints_the_table_and_writes_json_and_png(tiny, mvd, tmp_path)
 
 
 def test_eval_json_carries_the_probe(tiny):
-    from mvd_pipeline.train.evaluate import evaluate
+    from mvd_pipeline.stages.evaluate import evaluate
 
     result = evaluate(tiny[1], "pendulum_dual", episodes=2, episode_steps=8)
     assert set(result.probe_r2) == {"orientation", "velocity", "mean"} and "2-fold" in result.probe_note

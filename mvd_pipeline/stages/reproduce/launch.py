@@ -1,4 +1,4 @@
-"""`python -m mvd_pipeline.reproduce.launch PARENT_PID ARGS...`: exec `python -m mvd_pipeline.cli ARGS`
+"""`python -m mvd_pipeline.stages.reproduce.launch PARENT_PID ARGS...`: exec `python -m mvd_pipeline.cli ARGS`
 after asking Linux to send it SIGINT when the orchestrator dies (kill -9 included), so no stage is
 left running on its own and the next `reproduce` never races an orphan for a run folder. SIGINT,
 not SIGKILL: pretrain then writes a checkpoint before it exits. Elsewhere it just execs."""

@@ -36,8 +36,8 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, SpinnerColumn
 
 from mvd_pipeline.atomic import write_json_atomic, write_text_atomic
 from mvd_pipeline.errors import UserError
-from mvd_pipeline.reproduce.cells import Cell
-from mvd_pipeline.reproduce.layout import STAGES, RunPaths, read_json
+from mvd_pipeline.stages.reproduce.cells import Cell
+from mvd_pipeline.stages.reproduce.layout import STAGES, RunPaths, read_json
 
 console = Console(stderr=True)
 LOG_TAIL_LINES = 40
@@ -49,7 +49,7 @@ StageRunner = Callable[[str, list[str], Path, dict, threading.Event, RunPaths], 
 def subprocess_runner(stage: str, argv: list[str], log: Path, env: dict, stop: threading.Event, paths: RunPaths) -> int:
     """`python -m mvd_pipeline.cli ARGV` (through the launcher) with output to `log`; one SIGINT on stop."""
     log.parent.mkdir(parents=True, exist_ok=True)
-    command = [sys.executable, "-m", "mvd_pipeline.reproduce.launch", str(os.getpid()), *argv]
+    command = [sys.executable, "-m", "mvd_pipeline.stages.reproduce.launch", str(os.getpid()), *argv]
     with open(log, "ab") as out:
         out.write(f"\n$ mvd {' '.join(argv)}\n".encode())
         out.flush()

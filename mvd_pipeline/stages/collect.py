@@ -11,32 +11,30 @@ from __future__ import annotations
 import json
 import multiprocessing as mp
 import os
-import re
 import shutil
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from mvd_pipeline.data.episodes import EpisodeRecord
-from mvd_pipeline.data.features import dataset_features
+from mvd_pipeline.data.location import dataset_path
 from mvd_pipeline.data.writer import (
     BackgroundDatasetWriter,
     DatasetSpec,
     DatasetWriter,
     check_metadata,
-    committed_info,
     is_lerobot_dataset,
     read_info,
     sidecar,
 )
-from mvd_pipeline.envs import IMAGE_SIZE, get_task_spec, make_env, resolve_views
+from mvd_pipeline.envs import get_task_spec, make_env, resolve_views
 from mvd_pipeline.errors import UserError
-from mvd_pipeline.policies import check_policy, make_policy
+from mvd_pipeline.image_size import IMAGE_SIZE
 from mvd_pipeline.progress import EpisodeProgress
-from mvd_pipeline.rollout import play_episode
 from mvd_pipeline.signals import die_with_parent, stop_on_sigterm
-
-_REPO_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*/[A-Za-z0-9][A-Za-z0-9._-]*$")
+from mvd_pipeline.stages.common import dataset_spec_for_env
+from mvd_pipeline.stages.policies import check_policy, make_policy
+from mvd_pipeline.stages.rollout import play_episode
 
 
 @dataclass
@@ -82,13 +80,6 @@ class CollectResult:
         return sum(self.returns) / len(self.returns) if self.returns else float("nan")
 
 
-def dataset_path(root: Path | str, repo_id: str) -> Path:
-    """LeRobot's home layout: the dataset `USER/NAME` lives at `ROOT/USER/NAME`."""
-    if not isinstance(repo_id, str) or not _REPO_ID.match(repo_id):
-        raise UserError(f"repo id {repo_id!r} is not of the form USER/NAME (letters, digits, '.', '_', '-')")
-    return Path(root) / repo_id
-
-
 def _validate(cfg: CollectConfig) -> Path:
     get_task_spec(cfg.task)
     if not isinstance(cfg.episodes, int) or cfg.episodes < 1:
@@ -101,45 +92,6 @@ def _validate(cfg: CollectConfig) -> Path:
     if is_lerobot_dataset(path):
         check_metadata(path)  # before any simulator starts: a damaged dataset is one line, nothing changed
     return path
-
-
-def dataset_spec_for_env(task_name: str, env, path: Path, repo_id: str, video: bool = True) -> DatasetSpec:
-    """The dataset schema an env's episodes are written with (collect and finetune share it)."""
-    task = get_task_spec(task_name)
-    fps = task.fps(env.action_repeat)
-    if abs(fps - round(fps)) > 1e-6:
-        raise UserError(
-            f"action repeat {env.action_repeat} gives {fps:.3f} fps; LeRobot needs an "
-            "integer fps, choose another --action-repeat"
-        )
-    # Per-dimension state names ("arm_angles.0", ...); an existing dataset keeps the ones it has.
-    names = (
-        committed_info(path)["features"].get("observation.state", {}).get("names")
-        if is_lerobot_dataset(path)
-        else task.state_names(env.state_dim)
-    )
-    features = dataset_features(
-        env.views,
-        env.size,
-        env.state_dim,
-        task.action_dim,
-        video,
-        state_names=names if isinstance(names, list) and len(names) == env.state_dim else None,
-    )
-    return DatasetSpec(
-        path=path,
-        repo_id=repo_id,
-        features=features,
-        fps=int(round(fps)),
-        task=f"{task_name}: {task.description}",
-        robot_type=task.robot_type,
-        use_videos=video,
-    )
-
-
-def repo_id_of(path: Path) -> str:
-    """`ROOT/USER/NAME` -> `USER/NAME` (LeRobot's home layout)."""
-    return f"{path.parent.name}/{path.name}"
 
 
 def _make_env(cfg: CollectConfig):

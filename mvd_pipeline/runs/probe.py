@@ -357,7 +357,7 @@ def read_states(path: Path, episodes: Sequence[int]) -> dict[int, np.ndarray]:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from mvd_pipeline.data.cache import _column_array, _corrupt
+    from mvd_pipeline.data.decode import column_array, corrupt_file_error
     from mvd_pipeline.data.features import STATE
 
     wanted = sorted({int(e) for e in episodes})
@@ -368,12 +368,12 @@ def read_states(path: Path, episodes: Sequence[int]) -> dict[int, np.ndarray]:
                 file, columns=["episode_index", "frame_index", STATE], filters=[("episode_index", "in", wanted)]
             )
         except (OSError, pa.ArrowException) as e:
-            raise _corrupt(file, e) from e
+            raise corrupt_file_error(file, e) from e
         if len(table) == 0:
             continue
         index = table.column("episode_index").to_numpy()
         frame = table.column("frame_index").to_numpy()
-        state = _column_array(table.column(STATE), len(table)).astype(np.float32)
+        state = column_array(table.column(STATE), len(table)).astype(np.float32)
         for ep in np.unique(index):
             rows = index == ep
             parts.setdefault(int(ep), []).append((frame[rows], state[rows]))
@@ -615,10 +615,11 @@ def probe_run(
     """`mvd probe`: every check first (one-line UserError, nothing written), then the probe, then the
     JSON and PNG (each written to a temp name and renamed)."""
     from mvd_pipeline.atomic import write_json_atomic
-    from mvd_pipeline.data.cache import EpisodeCache, open_dataset
+    from mvd_pipeline.data.cache import EpisodeCache
+    from mvd_pipeline.data.location import open_dataset
     from mvd_pipeline.data.features import STATE, views_of
     from mvd_pipeline.data.writer import read_info
-    from mvd_pipeline.train.checkpoint import agent_from_checkpoint, load_checkpoint
+    from mvd_pipeline.runs.checkpoint import agent_from_checkpoint, load_checkpoint
 
     if episodes is not None and episodes < MIN_EPISODES:
         raise UserError(f"--episodes must be at least {MIN_EPISODES} (fit on some, score on others), not {episodes}")

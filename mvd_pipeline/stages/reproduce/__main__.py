@@ -1,4 +1,5 @@
-"""`mvd reproduce --profile smoke --jobs 2 [--cells 'pendulum_dual_*' ...]` (or `python -m mvd_pipeline.reproduce`)
+"""`mvd reproduce --profile smoke --jobs 2 [--cells 'pendulum_dual_*' ...]`
+(also `python -m mvd_pipeline.stages.reproduce`).
 
 Runs every Table 1 cell (recipes/table1/*.toml) under a profile (recipes/table1/profiles/*.toml) and
 writes results/<profile>/{table1.md, table1.tex, curves_<task>.png, reconstruction_<task>.png,
@@ -43,9 +44,9 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    from mvd_pipeline.reproduce.aggregate import aggregate
-    from mvd_pipeline.reproduce.cells import load_cells
-    from mvd_pipeline.reproduce.orchestrator import Orchestrator, console
+    from mvd_pipeline.stages.reproduce.aggregate import aggregate
+    from mvd_pipeline.stages.reproduce.cells import load_cells
+    from mvd_pipeline.stages.reproduce.orchestrator import Orchestrator, console
 
     try:
         if args.jobs < 1:

@@ -98,7 +98,7 @@ def check_policy(name: str, task: str, views: list[str] | tuple[str, ...], size:
             f"{', '.join(sorted(POLICIES))}, or a run or checkpoint folder of `mvd pretrain`/`finetune`"
         )
     from mvd_pipeline.envs import get_task_spec
-    from mvd_pipeline.train.checkpoint import load_checkpoint
+    from mvd_pipeline.runs.checkpoint import load_checkpoint
 
     checkpoint = load_checkpoint(name)  # a folder that is no checkpoint is a one-line error there
     agent = checkpoint.agent_description
@@ -126,8 +126,8 @@ def check_policy(name: str, task: str, views: list[str] | tuple[str, ...], size:
 def make_policy(name: str, env: MultiViewEnv, noise: float = 0.0) -> Policy:
     checkpoint = check_policy(name, env.spec.name, env.views, env.size, noise)
     if checkpoint is not None:
-        from mvd_pipeline.train.agent_policy import AgentPolicy
-        from mvd_pipeline.train.checkpoint import agent_from_checkpoint
+        from mvd_pipeline.runs.checkpoint import agent_from_checkpoint
+        from mvd_pipeline.stages.agent_policy import AgentPolicy
 
         agent = agent_from_checkpoint(checkpoint, "cpu")
         agent.eval()

@@ -6,7 +6,7 @@ from pathlib import Path
 
 from mvd_pipeline.atomic import save_figure_atomic
 from mvd_pipeline.errors import UserError
-from mvd_pipeline.train.metrics_log import read_metrics
+from mvd_pipeline.runs.metrics_log import read_metrics
 
 # What a person looks at first, in this order, when present.
 CURVES = (

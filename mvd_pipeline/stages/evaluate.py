@@ -16,9 +16,9 @@ import numpy as np
 from mvd_pipeline.atomic import replacing
 from mvd_pipeline.envs import get_task_spec, make_env
 from mvd_pipeline.errors import UserError
-from mvd_pipeline.rollout import play_episode
-from mvd_pipeline.train.agent_policy import AgentPolicy
-from mvd_pipeline.train.checkpoint import agent_from_checkpoint, env_settings, load_checkpoint
+from mvd_pipeline.runs.checkpoint import agent_from_checkpoint, env_settings, load_checkpoint
+from mvd_pipeline.stages.agent_policy import AgentPolicy
+from mvd_pipeline.stages.rollout import play_episode
 
 EVAL_SEED = 1_000_000  # evaluation episodes use seeds no collection run reaches by default
 
@@ -186,7 +186,7 @@ def evaluate(
 def probe_state(task: str, data: list) -> tuple[dict[str, float | None] | None, str]:
     """R^2 per state group of a ridge probe from the policy's filtered (h, z) to the true state,
     cross-validated over the evaluation episodes (each predicted by a fit on the others)."""
-    from mvd_pipeline.train.probe import MIN_EPISODES, cross_validated_r2, mean_r2, task_state_groups
+    from mvd_pipeline.runs.probe import MIN_EPISODES, cross_validated_r2, mean_r2, task_state_groups
 
     if len(data) < MIN_EPISODES:
         return None, (
@@ -215,7 +215,7 @@ def baseline_returns(
 ) -> list[float]:
     """Returns of a reference policy (`random`, `expert`) on the same seeds and episode settings as an
     evaluated agent: the numbers every claim of learning stands beside."""
-    from mvd_pipeline.policies import POLICIES, make_policy
+    from mvd_pipeline.stages.policies import POLICIES, make_policy
 
     if policy not in POLICIES:
         raise UserError(f"unknown baseline {policy!r}; known: {', '.join(POLICIES)}")

@@ -14,7 +14,6 @@ before clipping: the same arithmetic as DDP, one flat all-reduce per optimiser.
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
 import time
 from dataclasses import dataclass
@@ -25,7 +24,7 @@ import torch
 from mvd_pipeline.config import Recipe
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.progress import StepProgress, console
-from mvd_pipeline.train.checkpoint import (
+from mvd_pipeline.runs.checkpoint import (
     check_resumable,
     load_checkpoint,
     restore_learner,
@@ -33,13 +32,10 @@ from mvd_pipeline.train.checkpoint import (
     run_folder_lock,
     save_checkpoint,
 )
-from mvd_pipeline.train.diagnostics import held_out_metrics, reconstruction_figure
-from mvd_pipeline.train.metrics_log import MetricsLog
-from mvd_pipeline.train.probe import PretrainProbe
-
-
-class NonFiniteLoss(UserError):
-    pass
+from mvd_pipeline.runs.diagnostics import held_out_metrics, reconstruction_figure
+from mvd_pipeline.runs.metrics_log import MetricsLog
+from mvd_pipeline.runs.probe import PretrainProbe
+from mvd_pipeline.stages.common import check_finite, checkpoint_due, progress_info, resolve_device
 
 
 @dataclass
@@ -50,16 +46,6 @@ class PretrainResult:
     metrics: Path
     pictures: list[Path]
     interrupted: bool = False
-
-
-def resolve_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise UserError("--device cuda was asked for but no CUDA device is available; use --device cpu or auto")
-    if name not in ("cpu",) and not name.startswith("cuda"):
-        raise UserError(f"unknown device {name!r}; use auto, cpu or cuda")
-    return torch.device(name)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -135,23 +121,6 @@ def init_distributed(device: torch.device) -> Distributed:
 # ---------------------------------------------------------------------------------------------
 
 
-def checkpoint_due(minutes: float, since: float) -> bool:
-    """True when `minutes` > 0 of wall-clock have passed since `since` (a time.perf_counter())."""
-    return minutes > 0 and time.perf_counter() - since >= 60 * minutes
-
-
-def _check_finite(metrics: dict[str, float], step: int, last_checkpoint: Path | None) -> None:
-    for name, value in metrics.items():
-        if not math.isfinite(value):
-            kept = (
-                f"the last good checkpoint is {last_checkpoint}" if last_checkpoint else "no checkpoint was written yet"
-            )
-            raise NonFiniteLoss(
-                f"loss term {name} became {value} at step {step}; the run stopped and {kept} "
-                "(try a lower world_model.lr or --set agent.bf16=false)"
-            )
-
-
 def _update(learner, batch: dict, train_behavior: bool) -> dict[str, float]:
     if train_behavior:
         return learner.update(batch)
@@ -159,11 +128,6 @@ def _update(learner, batch: dict, train_behavior: bool) -> dict[str, float]:
     _, metrics = learner.train_world_model(batch)
     names = list(metrics)
     return dict(zip(names, torch.stack([metrics[k].detach().float().reshape(()) for k in names]).tolist()))
-
-
-def _progress_info(metrics: dict[str, float]) -> dict[str, float]:
-    keys = ("model_loss", "nce_accuracy", "image_loss", "kl", "reward_loss", "actor_loss", "critic_loss")
-    return {k: metrics[k] for k in keys if k in metrics}
 
 
 def pretrain(
@@ -182,7 +146,8 @@ def pretrain(
 def _pretrain(
     dataset: str | Path, recipe: Recipe, out: Path, resume: bool, root: Path, show_progress: bool
 ) -> PretrainResult:
-    from mvd_pipeline.data.cache import EpisodeCache, dataset_image_size, open_dataset, split_episodes
+    from mvd_pipeline.data.cache import EpisodeCache, dataset_image_size, split_episodes
+    from mvd_pipeline.data.location import open_dataset
     from mvd_pipeline.data.sampler import SequenceSampler
     from mvd_pipeline.models import Learner, build_agent, get_method
     from mvd_pipeline.models.methods import min_views
@@ -286,8 +251,8 @@ def _pretrain(
             while not final:
                 metrics = _update(learner, sampler.sample(), train.train_behavior)
                 step += 1
-                _check_finite(metrics, step, last)
-                bar.update(step, _progress_info(metrics))
+                check_finite(metrics, step, last)
+                bar.update(step, progress_info(metrics))
                 out_of_time = train.max_minutes > 0 and time.perf_counter() - started > 60 * train.max_minutes
                 if dist.world > 1:  # every rank stops at the same step
                     out_of_time = dist.any(out_of_time)

@@ -26,16 +26,14 @@ from pathlib import Path
 import torch
 
 from mvd_pipeline.config import Recipe
-from mvd_pipeline.data.collect import dataset_spec_for_env, repo_id_of
 from mvd_pipeline.data.features import image_key
+from mvd_pipeline.data.location import repo_id_of
 from mvd_pipeline.data.writer import BackgroundDatasetWriter, check_metadata, is_lerobot_dataset, read_info
-from mvd_pipeline.envs import IMAGE_SIZE, get_task_spec, make_env
+from mvd_pipeline.envs import get_task_spec, make_env
 from mvd_pipeline.errors import UserError
-from mvd_pipeline.policies import RandomPolicy
+from mvd_pipeline.image_size import IMAGE_SIZE
 from mvd_pipeline.progress import StepProgress, console
-from mvd_pipeline.rollout import play_episode
-from mvd_pipeline.train.agent_policy import AgentPolicy
-from mvd_pipeline.train.checkpoint import (
+from mvd_pipeline.runs.checkpoint import (
     agent_from_checkpoint,
     check_resumable,
     env_settings,
@@ -46,9 +44,18 @@ from mvd_pipeline.train.checkpoint import (
     run_folder_lock,
     save_checkpoint,
 )
-from mvd_pipeline.train.evaluate import check_task_views, evaluate_agent
-from mvd_pipeline.train.metrics_log import MetricsLog
-from mvd_pipeline.train.pretrain import _check_finite, _progress_info, checkpoint_due, resolve_device
+from mvd_pipeline.runs.metrics_log import MetricsLog
+from mvd_pipeline.stages.agent_policy import AgentPolicy
+from mvd_pipeline.stages.common import (
+    check_finite,
+    checkpoint_due,
+    dataset_spec_for_env,
+    progress_info,
+    resolve_device,
+)
+from mvd_pipeline.stages.evaluate import check_task_views, evaluate_agent
+from mvd_pipeline.stages.policies import RandomPolicy
+from mvd_pipeline.stages.rollout import play_episode
 
 
 @dataclass
@@ -251,10 +258,10 @@ def _finetune(
                     for _ in range(ft.updates_per_train):
                         metrics = learner.update(sampler.sample())
                         counters["updates"] += 1
-                        _check_finite(metrics, counters["updates"], last)
+                        check_finite(metrics, counters["updates"], last)
                     if checkpoint_due(train.checkpoint_minutes, saved["at"]):
                         last = checkpoint()  # by wall-clock, mid-episode: a kill -9 loses at most this much
-                    bar.update(counters["env_steps"], _progress_info(metrics), updates=counters["updates"])
+                    bar.update(counters["env_steps"], progress_info(metrics), updates=counters["updates"])
 
             while counters["env_steps"] < ft.env_steps:
                 episode = play_episode(env, policy, seed=train.seed + writer.next_episode_index, after_step=after_step)
@@ -271,7 +278,7 @@ def _finetune(
                         "env_steps_per_s": counters["env_steps"] / (time.perf_counter() - start),
                     },
                 )
-                info = {"return": episode.episode_return, **_progress_info(metrics)}
+                info = {"return": episode.episode_return, **progress_info(metrics)}
                 bar.update(counters["env_steps"], info, updates=counters["updates"])
                 out_of_time = ft.max_minutes > 0 and time.perf_counter() - start > 60 * ft.max_minutes
                 done = counters["env_steps"] >= ft.env_steps or out_of_time

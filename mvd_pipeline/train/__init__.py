@@ -1,1 +1,0 @@
-"""Training stages: pretrain (offline, from a dataset), finetune (online), evaluation."""
