@@ -69,7 +69,7 @@ def collect(
     seed: Annotated[int, typer.Option(help="Episode i is played with seed SEED + i.")] = 0,
     video: Annotated[bool, typer.Option("--video/--no-video", help="Store images as mp4 video or PNG.")] = True,
     episode_steps: Annotated[int | None, typer.Option(help="Cap on agent steps per episode.")] = None,
-    views: Annotated[str | None, typer.Option(help="Comma-separated cameras (default: the task's).")] = None,
+    views: _views_option("Cameras to record, comma-separated [default: the task's].") = None,
     size: Annotated[int, typer.Option(help="Image height = width in pixels.")] = IMAGE_SIZE,
     action_repeat: Annotated[int | None, typer.Option(help="Simulator steps per agent step.")] = None,
     quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
@@ -92,7 +92,7 @@ def collect(
         episode_steps=episode_steps,
         size=size,
         action_repeat=action_repeat,
-        views=views.split(",") if views else None,
+        views=views,
     )
     result = run_collect(cfg, show_progress=not quiet)
     if result.episodes_added:
@@ -150,36 +150,50 @@ def _recipe(
     overrides: list[str],
     resume_run: Path | None = None,
     override: bool = False,
+    start_from: Path | None = None,
     **flags,
 ):
     """The recipe file, then --set overrides, then the dedicated flags (the most specific wins). A resumed
     run (`resume_run`, once it has a checkpoint) goes on with the recipe it was started with; what this
-    command adds is laid over that one and must agree with it unless `override`."""
+    command adds is laid over that one and must agree with it unless `override`. A run started from
+    another (`start_from`, finetune --from) takes that run's recipe where no --recipe is named."""
     from mvd_pipeline.config import Recipe, load_recipe, resume_recipe
     from mvd_pipeline.runs.checkpoint import stored_recipe
 
-    extra = [
-        f"{key}={value!r}" if isinstance(value, str) else f"{key}={str(value).lower()}"
-        for key, value in flags.items()
-        if value is not None
-    ]
+    settings = {key: value for key, value in flags.items() if value is not None}
     stored = stored_recipe(resume_run) if resume_run is not None else None
     if stored is not None:
-        if recipe is None and not method and not overrides and not extra:
+        if recipe is None and not method and not overrides and not settings:
             return resume_recipe(stored, None, override, resume_run)
-        requested = load_recipe(recipe, [*overrides, *extra], base=None if recipe else Recipe.from_dict(stored))
+        base = None if recipe else Recipe.from_dict(stored)
+        requested = load_recipe(recipe, overrides, base=base, settings=settings)
         if method:
             requested.method = method
         return resume_recipe(stored, requested, override, resume_run)
-    loaded = load_recipe(recipe or "base", [*overrides, *extra])
+    source = stored_recipe(start_from) if start_from is not None and recipe is None else None
+    if source is not None:
+        loaded = load_recipe(None, overrides, base=Recipe.from_dict(source), settings=settings)
+    else:
+        loaded = load_recipe(recipe or "base", overrides, settings=settings)
     if method:
         loaded.method = method
     return loaded
 
 
+def _views_option(help: str):
+    """`--views a,b` parsed once into tuple[str, ...] (None when not given). The annotation is
+    `object` because typer cannot declare a tuple-valued single option; the parser gives the type."""
+    from mvd_pipeline.views import parse_views
+
+    return Annotated[object, typer.Option(parser=parse_views, metavar="A,B", help=help)]
+
+
 RecipeOption = Annotated[
     str | None,
-    typer.Option(help="Recipe name in recipes/ or a TOML path [default: base; with --resume, the run's own]."),
+    typer.Option(
+        help="Recipe name in recipes/ or a TOML path [default: base; with --resume, the run's own; "
+        "finetune --from: the pretrained run's]."
+    ),
 ]
 OverrideOption = Annotated[
     bool,
@@ -208,7 +222,7 @@ def pretrain(
     resume: Annotated[bool, typer.Option(help="Continue the run in --out from its newest checkpoint.")] = False,
     device: Annotated[str | None, typer.Option(help="auto, cpu or cuda (train.device).")] = None,
     seed: Annotated[int | None, typer.Option(help="train.seed")] = None,
-    views: Annotated[str | None, typer.Option(help="Comma-separated cameras of the dataset to use.")] = None,
+    views: _views_option("Cameras of the dataset to train on, comma-separated (train.views) [default: all].") = None,
     root: Annotated[Path, typer.Option(help="Datasets root for Hub ids.")] = Path("datasets"),
     overrides: SetOption = None,
     override: OverrideOption = False,
@@ -265,6 +279,7 @@ def finetune(
         overrides or [],
         out if resume else None,
         override,
+        start_from=from_run,
         **{
             "finetune.env_steps": env_steps,
             "train.device": device,
@@ -293,7 +308,7 @@ def evaluate(
     run: Annotated[Path, typer.Argument(help="A run folder (its newest checkpoint) or a checkpoint folder.")],
     task: Annotated[str, typer.Option(help="Task to evaluate on.")],
     episodes: Annotated[int, typer.Option(help="Evaluation episodes (deterministic actor).")] = 10,
-    views: Annotated[str | None, typer.Option(help="Cameras the agent may use (a subset of the model's).")] = None,
+    views: _views_option("Cameras the agent may use (a subset of the model's).") = None,
     video: Annotated[Path | None, typer.Option(help="Write an mp4 of the first episode here.")] = None,
     drop_each_view: Annotated[bool, typer.Option(help="Also evaluate with each camera left out in turn.")] = False,
     episode_steps: Annotated[int | None, typer.Option(help="Cap on agent steps per episode.")] = None,
@@ -321,7 +336,7 @@ def evaluate(
     from mvd_pipeline.stages.evaluate import evaluate as run_eval
     from mvd_pipeline.stages.policies import POLICIES
 
-    present = views.split(",") if views else None
+    present = list(views) if views is not None else None
     baseline_names = [b for b in (baselines or "").split(",") if b]
     unknown = [b for b in baseline_names if b not in POLICIES]
     if unknown:

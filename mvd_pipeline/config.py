@@ -24,6 +24,7 @@ from pathlib import Path
 
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.models.config import AgentConfig
+from mvd_pipeline.views import parse_views
 
 RECIPE_DIR = Path(__file__).resolve().parents[1] / "recipes"
 # Keys a recipe may carry for other readers: `extends` (the loader), `[reproduce]` (the Table 1
@@ -51,7 +52,7 @@ class TrainConfig:
     seed: int = 0
     max_minutes: float = 0.0  # > 0: also stop (with held-out metrics and a checkpoint) after this wall-clock time
     device: str = "auto"  # auto | cpu | cuda
-    views: str = ""  # comma-separated subset of the dataset's cameras; "" = all
+    views: tuple[str, ...] = ()  # the dataset's cameras to train on, in this order; () = all of them
 
 
 @dataclass
@@ -109,6 +110,8 @@ def _sections_of(data: dict) -> dict:
 
 
 def _coerce(value, annotation, where: str):
+    if annotation == tuple[str, ...]:  # train.views: a TOML list, or "a,b" from --set
+        return parse_views(value)
     kind = {"int": int, "float": float, "bool": bool, "str": str}.get(str(annotation), annotation)
     if kind is float and isinstance(value, int) and not isinstance(value, bool):
         return float(value)
@@ -193,10 +196,13 @@ def parse_override(text: str) -> tuple[str, str, object]:
 
 
 def load_recipe(
-    name: str | Path | None = None, overrides: list[str] | tuple[str, ...] = (), base: Recipe | None = None
+    name: str | Path | None = None,
+    overrides: list[str] | tuple[str, ...] = (),
+    base: Recipe | None = None,
+    settings: dict[str, object] | None = None,
 ) -> Recipe:
     """Defaults (or a copy of `base`), then the recipe file chain (base first), then `section.key=value`
-    overrides."""
+    overrides, then `settings` ({"section.key": value}, already typed: a command's dedicated flags)."""
     recipe = Recipe() if base is None else Recipe.from_dict(base.to_dict())
     if name is not None:
         for path, data in _read_recipe_file(find_recipe(name)):
@@ -205,6 +211,9 @@ def load_recipe(
         section, key, value = parse_override(text)
         data = {"method": value} if (section, key) == ("recipe", "method") else {section: {key: value}}
         _apply(recipe, data, source="--set")
+    for dotted, value in (settings or {}).items():
+        section, key = dotted.split(".", 1)
+        _apply(recipe, {section: {key: value}}, source=f"--{key.replace('_', '-')}")
     return recipe
 
 

@@ -6,7 +6,7 @@ import ast
 from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / "mvd_pipeline"
-BASE = {"mvd_pipeline", "errors", "atomic", "locks", "signals", "progress", "image_size"}
+BASE = {"mvd_pipeline", "errors", "atomic", "locks", "signals", "progress", "image_size", "views"}
 LOWER = {
     "envs": BASE,
     "data": BASE,

@@ -21,6 +21,7 @@ from mvd_pipeline.data.features import ACTION, DONE, REWARD, TRUNCATED, image_ke
 from mvd_pipeline.data.writer import check_metadata, is_lerobot_dataset, read_info
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.image_size import IMAGE_SIZE, MIN_IMAGE_SIZE, model_image_size
+from mvd_pipeline.views import check_views
 
 CACHE_FORMAT = 1  # part of every cache key: bump it when decoding or the cache layout changes
 TOLERANCE_S = 1e-4  # lerobot's default timestamp tolerance
@@ -124,21 +125,7 @@ def read_source(path: Path, views: list[str] | None, image_size: int) -> Dataset
         raise UserError(
             f"{path} has no camera (no observation.images.* feature); the world model needs at least one view"
         )
-    if views is None:
-        chosen = list(available)
-    else:
-        if isinstance(views, str):
-            views = [v for v in views.split(",") if v]
-        chosen = list(views)
-        unknown = [v for v in chosen if v not in available]
-        if unknown:
-            raise UserError(
-                f"unknown view(s) {', '.join(unknown)} for {path.name}; its cameras are {', '.join(available)}"
-            )
-        if len(set(chosen)) != len(chosen) or not chosen:
-            raise UserError(
-                f"views {chosen} must name each camera once, at least one; its cameras are {', '.join(available)}"
-            )
+    chosen = list(available if views is None else check_views(views, available, path.name, "choose other --views"))
     if ACTION not in features:
         raise UserError(f"{path} has no 'action' feature; the world model needs the actions")
     action_dim = int(np.prod(features[ACTION]["shape"]))

@@ -21,6 +21,7 @@ from collections.abc import Sequence
 from mvd_pipeline.envs.base import MultiViewEnv, StepResult, TaskSpec
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.image_size import IMAGE_SIZE
+from mvd_pipeline.views import check_views
 
 __all__ = [
     "TASKS",
@@ -163,21 +164,11 @@ def get_task_spec(name: str) -> TaskSpec:
         raise UserError(f"unknown task {name!r}; known tasks: {', '.join(TASKS)}") from None
 
 
-def resolve_views(spec: TaskSpec, views: Sequence[str] | str | None) -> tuple[str, ...]:
-    """The views to render: the task's defaults for None; a list or a comma-separated string."""
+def resolve_views(spec: TaskSpec, views: Sequence[str] | None) -> tuple[str, ...]:
+    """The views to render: the task's defaults for None, else the named ones (checked)."""
     if views is None:
         return spec.default_views
-    if isinstance(views, str):
-        views = [v.strip() for v in views.split(",") if v.strip()]
-    views = tuple(views)
-    if not views:
-        raise UserError(f"no views given for task {spec.name!r}; name at least one of: {', '.join(spec.views)}")
-    unknown = [v for v in views if v not in spec.views]
-    if unknown:
-        raise UserError(f"task {spec.name!r} has no view {unknown[0]!r}; its views are: {', '.join(spec.views)}")
-    if len(set(views)) != len(views):
-        raise UserError(f"view names repeat in {list(views)}; name each view of {spec.name!r} once")
-    return views
+    return check_views(views, spec.views, f"task {spec.name!r}", "choose among them (--views a,b)")
 
 
 def _check_int(name: str, value, low: int, high: int | None = None) -> int:

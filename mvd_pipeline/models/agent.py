@@ -24,6 +24,7 @@ from torch import nn
 
 from mvd_pipeline.models.behavior import ActorCritic
 from mvd_pipeline.models.config import AgentConfig
+from mvd_pipeline.models.fusion import check_view_mask
 from mvd_pipeline.models.world_model import WorldModel
 
 State = dict[str, torch.Tensor]  # {"deter": (B, deter), "stoch": (B, stoch)}
@@ -81,10 +82,7 @@ class Agent(nn.Module):
         mask = None
         if view_mask is not None:
             view_mask = view_mask.to(device).bool()
-            if not bool(view_mask.any(-1).all()):
-                from mvd_pipeline.errors import UserError
-
-                raise UserError("view_mask has an environment with no camera present; at least one view is needed")
+            check_view_mask(view_mask)
             mask = wm.expert_mask(view_mask)
         with self.autocast():
             x = wm.encoder_input(images, view_mask)

@@ -12,11 +12,13 @@ import torch
 from mvd_pipeline.errors import UserError
 
 
-def _check_mask(mask: torch.Tensor) -> None:
-    # One host sync; only paid when a mask is given (run-time missing cameras), never in the
-    # maskless training path.
+def check_view_mask(mask: torch.Tensor) -> None:
+    """A UserError unless every sample of a (..., V) camera mask has a camera present.
+
+    One host sync; only paid when a mask is given (run-time missing cameras), never in the
+    maskless training path."""
     if not bool(mask.any(dim=-1).all()):
-        raise UserError("view_mask has a sample with no view present; at least one camera is needed")
+        raise UserError("view_mask has a sample with no camera present; at least one camera is needed")
 
 
 def fuse_gaussian_experts(
@@ -31,7 +33,7 @@ def fuse_gaussian_experts(
     log_precision = -2.0 * torch.log(std)
     if mask is not None:
         if check:
-            _check_mask(mask)
+            check_view_mask(mask)
         log_precision = log_precision.masked_fill(~mask[..., None], float("-inf"))
     total = torch.logsumexp(log_precision, dim=-2)  # (..., D)
     weights = torch.exp(log_precision - total.unsqueeze(-2))  # softmax over views, 0 where masked
@@ -45,6 +47,6 @@ def fuse_categorical_experts(probs: torch.Tensor, mask: torch.Tensor | None = No
     if mask is None:
         return probs.mean(dim=-3)
     if check:
-        _check_mask(mask)
+        check_view_mask(mask)
     weights = mask.to(probs.dtype)[..., None, None]
     return (probs * weights).sum(dim=-3) / weights.sum(dim=-3).clamp(min=1.0)

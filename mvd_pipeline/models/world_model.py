@@ -19,6 +19,7 @@ from torch import nn
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.models.config import WorldModelConfig, resolved_free_nats
 from mvd_pipeline.models.encoder import MLP, ConvDecoder, ConvEncoder, images_to_float, random_shift
+from mvd_pipeline.models.fusion import check_view_mask
 from mvd_pipeline.models.objectives import ContrastiveHead, image_log_loss
 from mvd_pipeline.models.rssm import RSSM
 
@@ -114,8 +115,8 @@ class WorldModel(nn.Module):
         view_mask = batch.get("view_mask")
         if view_mask is not None:
             view_mask = view_mask.to(device, non_blocking=True).bool()
-            if not self.stacked and not bool(view_mask.any(-1).all()):  # one sync, only with a mask
-                raise UserError("view_mask has a step with no camera present; at least one view is needed")
+            if not self.stacked:  # stacked views take black images for absent cameras
+                check_view_mask(view_mask)
         x = self.encoder_input(images, view_mask)
         n = x.shape[0]  # b * t (stacked) or b * t * v (PoE)
         if self.contrastive:

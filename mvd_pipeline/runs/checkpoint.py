@@ -132,16 +132,18 @@ def run_folder_lock(run_dir: Path):
         handle.close()
 
 
-def stored_recipe(run_dir: Path) -> dict | None:
-    """The recipe (`Recipe.to_dict()`) stored with a run's newest checkpoint; None before its first."""
-    newest = latest_checkpoint(Path(run_dir))
+def stored_recipe(run: Path) -> dict | None:
+    """The recipe (`Recipe.to_dict()`) stored with a checkpoint, or with a run's newest one; None for a
+    run before its first checkpoint."""
+    run = Path(run)
+    newest = run if (run / "state.json").is_file() else latest_checkpoint(run)
     if newest is None:
         return None
     state = _read_state(newest)  # the weights are not needed to read the recipe
     if "recipe" not in state:
         raise UserError(
-            f"{newest} stores no recipe, so --resume cannot tell what the run was started with; "
-            "start a new run with another --out"
+            f"{newest} stores no recipe, so it cannot tell what the run was made with; "
+            "start a new run with another --out (or finetune with --from-scratch)"
         )
     return state["recipe"]
 
@@ -194,16 +196,24 @@ def load_checkpoint(path: Path | str) -> Checkpoint:
     return Checkpoint(path=path, state=state, model=model, training=training)
 
 
-def check_resumable(agent, checkpoint: Checkpoint, run: Path) -> None:
-    """A UserError unless `agent` has the checkpoint's method, inputs and every tensor's shape."""
+def check_same_model(
+    agent, checkpoint: Checkpoint, action: str, fix: str = "resume with the same --recipe, --set values and dataset views"
+) -> None:
+    """A UserError unless `agent` has the checkpoint's method, inputs and every tensor's shape; it names
+    the world-model sizes that differ. `action`: what cannot be done ("resume runs/x"); `fix`: how."""
     theirs, mine = checkpoint.agent_description, agent.describe()
     keys = ("method", "num_views", "action_dim", "image_size")
     shapes = {k: tuple(v.shape) for k, v in agent.state_dict().items()}
     if any(theirs[k] != mine[k] for k in keys) or shapes != {k: tuple(v.shape) for k, v in checkpoint.model.items()}:
-        raise UserError(
-            f"cannot resume {run}: the recipe or dataset gives another model shape than its checkpoint; "
-            "resume with the same --recipe, --set values and dataset views"
-        )
+        stored, given = theirs["config"], mine["config"]
+        differ = [
+            f"{part}.{k} = {given[part][k]!r} (the checkpoint's {stored[part].get(k)!r})"
+            for part in ("world_model", "behavior")
+            for k in given[part]
+            if stored[part].get(k) != given[part][k]
+        ]
+        what = "; ".join(differ[:3]) if differ else "other cameras, actions or image size"
+        raise UserError(f"cannot {action}: the recipe gives another model than its checkpoint ({what}); {fix}")
 
 
 def restore_learner(learner, checkpoint: Checkpoint) -> None:

@@ -42,6 +42,7 @@ import torch
 
 from mvd_pipeline.atomic import save_figure_atomic
 from mvd_pipeline.errors import UserError
+from mvd_pipeline.views import check_views
 
 RIDGE_C = tuple(10.0**k for k in range(-5, 4))  # alpha = c * (fit steps), searched
 INNER_FOLDS = 4  # the strength is picked by k-fold over the fit episodes
@@ -634,14 +635,7 @@ def probe_run(
             f"{path} has no {STATE} feature, so there is no true state to probe; use a dataset "
             "recorded by `mvd collect`"
         )
-    cameras = views_of(features)
-    missing = [v for v in views if v not in cameras]
-    if missing:
-        raise UserError(
-            f"{path.name} has no camera {missing[0]!r} that the model uses (model views: "
-            f"{', '.join(views)}; dataset cameras: {', '.join(cameras) or 'none'}); probe with a "
-            "dataset of the model's task and cameras"
-        )
+    check_views(views, views_of(features), path.name, "probe with a dataset of the model's task and cameras")
     action_dim = int(np.prod(features["action"]["shape"])) if "action" in features else -1
     if action_dim != description["action_dim"]:
         raise UserError(

@@ -19,6 +19,7 @@ from mvd_pipeline.errors import UserError
 from mvd_pipeline.runs.checkpoint import agent_from_checkpoint, env_settings, load_checkpoint
 from mvd_pipeline.stages.agent_policy import AgentPolicy
 from mvd_pipeline.stages.rollout import play_episode
+from mvd_pipeline.views import check_views
 
 EVAL_SEED = 1_000_000  # evaluation episodes use seeds no collection run reaches by default
 
@@ -50,14 +51,7 @@ class EvalResult:
 
 
 def check_task_views(task: str, views: list[str]) -> None:
-    spec = get_task_spec(task)
-    missing = [v for v in views if v not in spec.views]
-    if missing:
-        raise UserError(
-            f"task {task!r} has no camera {missing[0]!r} that the checkpoint was trained on "
-            f"(model views: {', '.join(views)}; task views: {', '.join(spec.views)}); "
-            "evaluate on the task the model was trained for"
-        )
+    check_views(views, get_task_spec(task).views, f"task {task!r}", "evaluate on the task the model was trained for")
 
 
 def write_video(path: Path, frames: list[np.ndarray], fps: int) -> Path:
@@ -154,12 +148,7 @@ def evaluate(
     views = list(checkpoint.state["dataset"]["views"])
     check_task_views(task, views)
     if present is not None:
-        unknown = [v for v in present if v not in views]
-        if unknown or not present:
-            raise UserError(
-                f"--views {','.join(present) or '(none)'}: the model's cameras are {', '.join(views)}; "
-                "name at least one of them"
-            )
+        present = list(check_views(present, views, "the model", "--views names a subset of them"))
     agent = agent_from_checkpoint(checkpoint, device)
     agent.eval()
     action_repeat = env_settings(checkpoint, task)["action_repeat"]

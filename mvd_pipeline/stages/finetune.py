@@ -34,8 +34,7 @@ from mvd_pipeline.errors import UserError
 from mvd_pipeline.image_size import IMAGE_SIZE
 from mvd_pipeline.progress import StepProgress, console
 from mvd_pipeline.runs.checkpoint import (
-    agent_from_checkpoint,
-    check_resumable,
+    check_same_model,
     env_settings,
     latest_checkpoint,
     load_checkpoint,
@@ -113,18 +112,25 @@ def _start(
             f"the checkpoint acts in {source.agent_description['action_dim']} dimensions but task "
             f"{task!r} has {get_task_spec(task).action_dim}; finetune on the task it was trained for"
         )
-    if previous is not None:  # a resumed run: the model its (stored, or --override) recipe describes
-        described = source.agent_description
-        agent = build_agent(
-            described["method"],
-            described["num_views"],
-            described["action_dim"],
-            described["image_size"],
-            dataclasses.replace(recipe.agent, device=str(device)),
-        )
-        check_resumable(agent, source, out)
+    # The model the recipe describes (a resumed run's own, or the pretrained run's recipe with this
+    # command's values over it): its learning settings apply, its sizes must be the checkpoint's.
+    described = source.agent_description
+    agent = build_agent(
+        described["method"],
+        described["num_views"],
+        described["action_dim"],
+        described["image_size"],
+        dataclasses.replace(recipe.agent, device=str(device)),
+    )
+    if previous is not None:
+        check_same_model(agent, source, f"resume {out}")
     else:
-        agent = agent_from_checkpoint(source, device)
+        check_same_model(
+            agent,
+            source,
+            f"finetune from {from_run}",
+            "a pretrained model keeps its sizes: drop those --recipe/--set values, or use --from-scratch",
+        )
     learner = Learner(agent)
     restore_learner(learner, source)
     counters = source.state.get("counters", {"env_steps": 0, "episodes": 0, "updates": source.step})

@@ -25,7 +25,7 @@ from mvd_pipeline.config import Recipe
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.progress import StepProgress, console
 from mvd_pipeline.runs.checkpoint import (
-    check_resumable,
+    check_same_model,
     load_checkpoint,
     restore_learner,
     resume_point,
@@ -168,7 +168,7 @@ def _pretrain(
     dist = init_distributed(device)
 
     path = open_dataset(dataset, root)
-    views = [v for v in train.views.split(",") if v] or None
+    views = list(train.views) or None
     if checkpoint is not None:
         views = checkpoint.state["dataset"]["views"]
     cache = EpisodeCache.load_or_build(
@@ -185,7 +185,7 @@ def _pretrain(
     agent_config = dataclasses.replace(recipe.agent, device=str(device))
     agent = build_agent(recipe.method, len(cache.views), cache.action_dim, cache.image_size, agent_config)
     if checkpoint is not None:
-        check_resumable(agent, checkpoint, out)
+        check_same_model(agent, checkpoint, f"resume {out}")
     learner = Learner(agent)
     learner.gradient_sync = dist.average_gradients
     step = 0

@@ -255,7 +255,7 @@ def test_views_subset_and_order_make_their_own_cache(handmade, handmade_cache):
     assert c.views == ["right"] and c.images.shape[1] == 1
     assert c.directory != handmade_cache.directory
     np.testing.assert_array_equal(c.images[:, 0], handmade_cache.images[:, 1])
-    swapped = EpisodeCache.load_or_build(handmade, views="right,left", image_size=16, progress=False)
+    swapped = EpisodeCache.load_or_build(handmade, views=["right", "left"], image_size=16, progress=False)
     np.testing.assert_array_equal(swapped.images[:, 1], handmade_cache.images[:, 0])
 
 
@@ -528,7 +528,7 @@ def test_unusable_image_sizes(handmade, size, match):
 
 
 def test_unknown_views_and_too_few_cameras(handmade):
-    with pytest.raises(UserError, match="unknown view.*front.*cameras are left, right") as e:
+    with pytest.raises(UserError, match="has no camera 'front'; its cameras are left, right") as e:
         EpisodeCache.load_or_build(handmade, views=["front", "left"], image_size=16, progress=False)
     _one_line(e)
     with pytest.raises(UserError, match="needs 2 cameras.*left") as e:

@@ -10,6 +10,7 @@ import pytest
 
 from mvd_pipeline.envs import TASK_SIMULATOR, TASKS, get_task_spec, make_env, resolve_views
 from mvd_pipeline.errors import UserError
+from mvd_pipeline.views import parse_views
 
 EXPECTED = {
     # task: (default views, action dim, action repeat, agent steps per episode, fps)
@@ -73,7 +74,9 @@ def test_view_selection():
     spec = TASKS["pendulum_dual"]
     assert resolve_views(spec, None) == ("above", "beside")
     assert resolve_views(spec, ["front"]) == ("front",)
-    assert resolve_views(spec, "beside, above") == ("beside", "above")
+    assert resolve_views(spec, parse_views("beside, above")) == ("beside", "above")
+    with pytest.raises(TypeError, match="parse_views"):
+        resolve_views(spec, "beside")
     with pytest.raises(UserError):
         resolve_views(spec, [])
     with pytest.raises(UserError):

@@ -1,24 +1,16 @@
-"""Tiny configurations and synthetic batches shared by the model tests."""
+"""The smoke recipe's model and synthetic batches, shared by the model tests."""
+
+import dataclasses
 
 import torch
 
-from mvd_pipeline.models import AgentConfig, BehaviorConfig, WorldModelConfig
+from mvd_pipeline.config import load_recipe
+from mvd_pipeline.models import AgentConfig
 
 
 def tiny_config(**agent_overrides) -> AgentConfig:
-    wm = WorldModelConfig(
-        deter=24,
-        hidden=24,
-        stoch=6,
-        classes=4,
-        cnn_depth=4,
-        mlp_units=24,
-        mlp_layers=1,
-        contrastive_dim=12,
-        overshooting=2,
-    )
-    bh = BehaviorConfig(horizon=3, mlp_units=24, mlp_layers=1)
-    return AgentConfig(world_model=wm, behavior=bh, **agent_overrides)
+    """recipes/smoke.toml's agent (the sizes are written there once), with `agent_overrides`."""
+    return dataclasses.replace(load_recipe("smoke").agent, **agent_overrides)
 
 
 def random_batch(b=2, t=4, v=2, a=2, size=16, seed=0, mask=False):

@@ -29,7 +29,8 @@ def test_unknown_method_lists_the_known_ones():
 @pytest.mark.parametrize("views", [1, 2, 3])
 def test_shapes_and_a_full_update(method, views):
     torch.manual_seed(0)
-    agent = build_agent(method, views, 2, 16, tiny_config())
+    config = tiny_config()
+    agent = build_agent(method, views, 2, 16, config)
     learner = Learner(agent)
     batch = random_batch(v=views, mask=views > 1)
     metrics = learner.update(batch)
@@ -51,8 +52,9 @@ def test_shapes_and_a_full_update(method, views):
     assert all(math.isfinite(v) for v in metrics.values()), metrics
 
     state = agent.initial_state(2)
-    assert state["deter"].shape == (2, 24)
-    stoch = 6 if METHODS[method].latent == "gaussian" else 24
+    deter, stoch, classes = config.world_model.deter, config.world_model.stoch, config.world_model.classes
+    assert state["deter"].shape == (2, deter)
+    stoch = stoch if METHODS[method].latent == "gaussian" else stoch * classes
     assert state["stoch"].shape == (2, stoch)
     mask = batch["view_mask"][:, 0] if views > 1 else None
     state = agent.observe(state, batch["images"][:, 0], batch["action"][:, 0], batch["is_first"][:, 0], mask)
@@ -62,7 +64,7 @@ def test_shapes_and_a_full_update(method, views):
     pictures = agent.decode(state)
     assert pictures.shape == (2, views, 3, 16, 16) and 0 <= pictures.min() and pictures.max() <= 1
     imagined = agent.imagine(state, torch.zeros(2, 5, 2))
-    assert imagined["deter"].shape == (2, 5, 24)
+    assert imagined["deter"].shape == (2, 5, deter)
     prediction = agent.open_loop_prediction(batch, context=2)
     assert prediction["model"].shape == prediction["truth"].shape == (2, 4, views, 3, 16, 16)
 

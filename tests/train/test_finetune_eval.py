@@ -317,3 +317,29 @@ def test_the_image_size_travels_with_the_data(tmp_path, mvd):
     )
     assert evaluated.returncode == 0, evaluated.stderr
     assert len(json.loads((tmp_path / "e.json").read_text())["results"][0]["returns"]) == 1
+
+
+def test_finetune_from_a_run_takes_its_recipe_and_this_commands_settings(pretrained, tmp_path, mvd):
+    """Without --recipe, `finetune --from` goes on with the pretrained run's recipe (smoke sizes here,
+    not base's), lays --set over it and trains with those values; a size the checkpoint does not have
+    is one line naming it."""
+    dataset_src, run = pretrained
+    dataset = tmp_path / "t" / "pend"
+    shutil.copytree(dataset_src, dataset)
+    common = ["--task", "pendulum_dual", "--dataset", str(dataset), "--episode-steps", str(STEPS)]
+    common += ["--env-steps", str(STEPS), "--device", "cpu", "--quiet", "--set", "finetune.train_every=10"]
+    out = tmp_path / "ft"
+    result = mvd("finetune", "--from", str(run), "--out", str(out), *common, "--set", "behavior.actor_lr=0.00123")
+    assert result.returncode == 0, result.stderr
+    state = load_checkpoint(out).state
+    assert state["recipe"]["agent"]["world_model"]["deter"] == 32  # recipes/smoke.toml's, as pretrained
+    assert state["agent"]["config"]["behavior"]["actor_lr"] == 0.00123
+    assert state["optimizers"]["actor"]["param_groups"][0]["lr"] == 0.00123
+
+    refused = mvd(
+        "finetune", "--from", str(run), "--out", str(tmp_path / "o"), *common, "--set", "world_model.deter=64"
+    )
+    assert refused.returncode == 2
+    lines = refused.stderr.strip().splitlines()
+    assert len(lines) == 1 and "world_model.deter = 64" in lines[0] and "--from-scratch" in lines[0], refused.stderr
+    assert not (tmp_path / "o" / "checkpoints").exists()

@@ -51,3 +51,19 @@ def test_override_values_are_toml_literals():
     assert parse_override("agent.bf16=true") == ("agent", "bf16", True)
     assert parse_override("world_model.lr=1e-4") == ("world_model", "lr", 1e-4)
     assert parse_override("train.views=front,side") == ("train", "views", "front,side")
+
+
+def test_views_are_one_typed_tuple_from_every_source(tmp_path):
+    """--set (a comma string), a recipe file (a TOML list), a command flag (already a tuple) and a
+    checkpoint's stored recipe (a JSON list, or "" from runs before the tuple) give the same value."""
+    assert load_recipe("base", ["train.views=front,side"]).train.views == ("front", "side")
+    recipe_file = tmp_path / "views.toml"
+    recipe_file.write_text('extends = "base"\n[train]\nviews = ["side", "front"]\n')
+    assert load_recipe(recipe_file).train.views == ("side", "front")
+    assert load_recipe("base", settings={"train.views": ("above",)}).train.views == ("above",)
+    assert load_recipe("base").train.views == ()
+    stored = Recipe(train=load_recipe("base", ["train.views=a,b"]).train).to_dict()
+    assert Recipe.from_dict(stored).train.views == ("a", "b")
+    assert Recipe.from_dict({"train": {"views": ""}}).train.views == ()
+    with pytest.raises(UserError, match="camera names"):
+        load_recipe("base", ["train.views=[1, 2]"])
