@@ -337,11 +337,15 @@ def main() -> None:
     parser.add_argument("--tasks", default="reacher_blind,pendulum_dual")
     parser.add_argument("--methods", default="mvdreamingv2,dreamingv2")
     parser.add_argument("--recipe", default="learn_small")
-    parser.add_argument("--pretrain-minutes", type=float, default=6.0)
-    parser.add_argument("--finetune-minutes", type=float, default=3.0)
+    parser.add_argument("--pretrain-minutes", type=float, default=4.0)
+    # The offline model is wrong where its own actor goes (it predicts reward the env never gives);
+    # online episodes correct that: pendulum_dual reached 333-693 within 2.5k-10k finetune env steps.
+    parser.add_argument("--finetune-minutes", type=float, default=8.0)
     parser.add_argument("--expert-episodes", type=int, default=15)
     parser.add_argument("--random-episodes", type=int, default=15)
-    parser.add_argument("--noise", type=float, default=1.0, help="expert action noise of the dataset")
+    # Measured (6 episodes each): pendulum's expert returns 877 / 838 / 801 / 34 at noise 0 / 0.3 / 0.5 / 1.0,
+    # reacher's 988 / 986 / 984 / 966. At 1.0 the pendulum data holds almost no reward; 0.5 keeps it mixed.
+    parser.add_argument("--noise", type=float, default=0.5, help="expert action noise of the dataset")
     parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes (seeds EVAL_SEED + i)")
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--out", type=Path, default=REPO / "bench" / "out" / "learn")

@@ -91,8 +91,9 @@ def _terminate(proc: subprocess.Popen, whole_group: bool) -> str:
             break  # nothing of the group is left
         assert time.time() < deadline, "a child process outlived the stage"
         time.sleep(0.2)
-    assert "leaked semaphore" not in stderr, stderr
-    assert "Traceback" not in stderr, stderr
+    for unwanted in ("leaked semaphore", "Traceback"):
+        if unwanted in stderr:  # pytest.fail shows the whole stderr; an assert message is cut short
+            pytest.fail(f"{unwanted!r} on stderr:\n{stderr}", pytrace=False)
     return stderr
 
 
