@@ -337,10 +337,11 @@ def main() -> None:
     parser.add_argument("--tasks", default="reacher_blind,pendulum_dual")
     parser.add_argument("--methods", default="mvdreamingv2,dreamingv2")
     parser.add_argument("--recipe", default="learn_small")
-    parser.add_argument("--pretrain-minutes", type=float, default=4.0)
-    # The offline model is wrong where its own actor goes (it predicts reward the env never gives);
-    # online episodes correct that: pendulum_dual reached 333-693 within 2.5k-10k finetune env steps.
-    parser.add_argument("--finetune-minutes", type=float, default=8.0)
+    # Measured on pendulum_dual: finetuning from ~450 pretrain updates (4 min) stays at 0, from ~1,300-1,500
+    # (14 min) it returns 333-693 within 2.5k-10k env steps; the offline model alone is exploited by its
+    # actor (it predicts reward the env never gives), online episodes correct it.
+    parser.add_argument("--pretrain-minutes", type=float, default=14.0)
+    parser.add_argument("--finetune-minutes", type=float, default=6.0)
     parser.add_argument("--expert-episodes", type=int, default=15)
     parser.add_argument("--random-episodes", type=int, default=15)
     # Measured (6 episodes each): pendulum's expert returns 877 / 838 / 801 / 34 at noise 0 / 0.3 / 0.5 / 1.0,

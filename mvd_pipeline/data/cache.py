@@ -124,7 +124,7 @@ class EpisodeCache:
     def load_or_build(
         cls,
         dataset: str | Path,
-        views: list[str] | str | None = None,
+        views: list[str] | None = None,
         image_size=IMAGE_SIZE,
         *,
         root: str | Path = "datasets",

@@ -187,7 +187,7 @@ def make_env(
     size: int = IMAGE_SIZE,
     action_repeat: int | None = None,
     seed: int = 0,
-    views: Sequence[str] | str | None = None,
+    views: Sequence[str] | None = None,
     episode_steps: int | None = None,
 ) -> MultiViewEnv:
     """Build the environment of `task`.

@@ -1,0 +1,84 @@
+"""Is the world model right where its own actor goes? (`python scripts/imagination_check.py RUN --task T`)
+
+Plays the trained actor (deterministic) in the real environment; from filtered states along each
+episode it rolls the prior forward H steps twice: open loop with the actions that were really executed
+(the model's dynamics and reward head alone), and closed loop with the actor choosing in imagination
+(what the actor-critic learns from). Both predicted reward sums are printed beside the real one. A
+model that predicts reward the environment never gives, on the actor's own states, is being
+exploited: the actor learned a plan that works only in imagination (more, or online, data helps).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import torch
+
+from mvd_pipeline.envs import make_env
+from mvd_pipeline.runs.checkpoint import agent_from_checkpoint, env_settings, load_checkpoint
+from mvd_pipeline.stages.agent_policy import AgentPolicy
+
+
+def predicted_rewards(agent, h, z, actions=None, horizon: int = 15) -> float:
+    """Sum of the reward head over `horizon` prior steps from (h, z): with `actions` (open loop) or
+    with the deterministic actor (closed loop)."""
+    wm, total = agent.world_model, 0.0
+    with torch.no_grad(), agent.autocast():
+        for k in range(horizon):
+            action = actions[k] if actions is not None else agent.behavior.actor(wm.feat(h, z), True)
+            h, z = wm.rssm.img_step(h, z, action)
+            total += float(wm.reward(wm.feat(h, z)).float())
+    return total
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run", help="a run or checkpoint folder")
+    parser.add_argument("--task", required=True)
+    parser.add_argument("--episodes", type=int, default=4)
+    parser.add_argument("--steps", type=int, default=300, help="agent steps played per episode")
+    parser.add_argument("--horizon", type=int, default=15, help="imagined steps (the recipe's behavior.horizon)")
+    args = parser.parse_args()
+    checkpoint = load_checkpoint(args.run)
+    agent = agent_from_checkpoint(checkpoint)
+    agent.eval()
+    views = list(checkpoint.state["dataset"]["views"])
+    env = make_env(args.task, seed=0, views=views, **env_settings(checkpoint, args.task))
+    rows = []
+    try:
+        for seed in range(args.episodes):
+            policy = AgentPolicy(agent, views, deterministic=True)
+            policy.reset(seed)
+            observation = env.reset(seed=seed)
+            states, actions, rewards = [], [], []
+            for _ in range(args.steps):
+                action = policy.act(observation)
+                states.append((policy.state["deter"].clone(), policy.state["stoch"].clone()))
+                observation = env.step(action)
+                actions.append(torch.as_tensor(action, dtype=torch.float32)[None])
+                rewards.append(observation.reward)
+                if observation.done:
+                    break
+            for t in range(0, len(states) - args.horizon, args.horizon):
+                h, z = states[t]
+                rows.append(
+                    (
+                        sum(rewards[t : t + args.horizon]),
+                        predicted_rewards(agent, h, z, actions[t : t + args.horizon], args.horizon),
+                        predicted_rewards(agent, h, z, None, args.horizon),
+                    )
+                )
+    finally:
+        env.close()
+    r = np.array(rows)
+    print(
+        f"{len(r)} windows of {args.horizon} steps from the actor's real episodes, reward summed per window:\n"
+        f"  real {r[:, 0].mean():.2f}   model, executed actions {r[:, 1].mean():.2f}   "
+        f"model, actor in imagination {r[:, 2].mean():.2f}\n"
+        f"  mean absolute error of the model with the executed actions: {np.abs(r[:, 1] - r[:, 0]).mean():.2f}"
+    )
+
+
+if __name__ == "__main__":
+    main()
