@@ -162,22 +162,19 @@ def _recipe(
 
     settings = {key: value for key, value in flags.items() if value is not None}
     stored = stored_recipe(resume_run) if resume_run is not None else None
-    if stored is not None:
-        if recipe is None and not method and not overrides and not settings:
-            return resume_recipe(stored, None, override, resume_run)
-        base = None if recipe else Recipe.from_dict(stored)
-        requested = load_recipe(recipe, overrides, base=base, settings=settings)
-        if method:
-            requested.method = method
-        return resume_recipe(stored, requested, override, resume_run)
-    source = stored_recipe(start_from) if start_from is not None and recipe is None else None
-    if source is not None:
-        loaded = load_recipe(None, overrides, base=Recipe.from_dict(source), settings=settings)
+    if stored is not None and recipe is None and not method and not overrides and not settings:
+        return resume_recipe(stored, None, override, resume_run)
+    # Without --recipe, a run's own recipe is the base: the resumed run's, or the one finetune starts from.
+    own = stored
+    if own is None and start_from is not None and recipe is None:
+        own = stored_recipe(start_from)
+    if recipe is None and own is not None:
+        loaded = load_recipe(None, overrides, base=Recipe.from_dict(own), settings=settings)
     else:
         loaded = load_recipe(recipe or "base", overrides, settings=settings)
     if method:
         loaded.method = method
-    return loaded
+    return loaded if stored is None else resume_recipe(stored, loaded, override, resume_run)
 
 
 def _views_option(help: str):

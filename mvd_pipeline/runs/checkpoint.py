@@ -135,8 +135,7 @@ def run_folder_lock(run_dir: Path):
 def stored_recipe(run: Path) -> dict | None:
     """The recipe (`Recipe.to_dict()`) stored with a checkpoint, or with a run's newest one; None for a
     run before its first checkpoint."""
-    run = Path(run)
-    newest = run if (run / "state.json").is_file() else latest_checkpoint(run)
+    newest = _find_checkpoint(Path(run))
     if newest is None:
         return None
     state = _read_state(newest)  # the weights are not needed to read the recipe
@@ -160,12 +159,15 @@ def env_settings(checkpoint: Checkpoint, task: str) -> dict:
     return {"size": int(checkpoint.agent_description["image_size"]), "action_repeat": repeat}
 
 
+def _find_checkpoint(path: Path) -> Path | None:
+    """`path` if it is a checkpoint folder, else a run folder's newest checkpoint (None before its first)."""
+    return path if (path / "state.json").is_file() else latest_checkpoint(path)
+
+
 def resolve_checkpoint(path: Path | str) -> Path:
     """A checkpoint folder, or a run folder (its newest checkpoint)."""
     path = Path(path)
-    if (path / "state.json").is_file():
-        return path
-    newest = latest_checkpoint(path)
+    newest = _find_checkpoint(path)
     if newest is None:
         raise UserError(
             f"{path} is not an mvd checkpoint or run (no checkpoints/step-*/state.json); "
