@@ -63,6 +63,10 @@ class FinetuneConfig:
     prefill_episodes: int = 5  # random episodes first when starting from scratch
     train_every: int = 5  # environment steps between training phases (DreamerV2 DMC: train_every 5)
     updates_per_train: int = 1
+    # At least this share of each batch from the episodes this run collects (0: uniform over the whole
+    # dataset, as DreamerV2's replay). Offline-to-online: a model pretrained on the dataset is wrong
+    # where the new actor goes, and uniform replay shows it those episodes rarely while they are few.
+    online_fraction: float = 0.0
     exploration_noise: float = 0.0  # Gaussian noise on the sampled action (the actor samples already)
     eval_every: int = 10_000  # environment steps between evaluation episodes
     eval_episodes: int = 5

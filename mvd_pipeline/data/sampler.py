@@ -48,6 +48,9 @@ class SequenceSampler:
 
     `episodes`: restrict to these episode indices (e.g. the held-out ones from `split_episodes`);
     None means every episode, including ones appended to the cache later (`append_episode`).
+    `recent_fraction`, `recent_from`: each window comes from an episode with index >= recent_from with
+    probability max(recent_fraction, their share of the valid starts), once there is one (online
+    finetuning draws at least this share from its own new episodes; Ball et al. 2023, RLPD).
     `device`: where batches go; on CUDA they are built in pinned memory and copied non-blocking.
     `prefetch`: batches prepared ahead by a background thread (0: build each on `sample()`).
     Use as an iterator (endless) or call `sample()`; `close()` (or `with`) stops the thread.
@@ -63,6 +66,8 @@ class SequenceSampler:
         prefetch: int = 2,
         episodes=None,
         view_mask: bool = False,
+        recent_fraction: float = 0.0,
+        recent_from: int = 0,
     ):
         for name, value in (("batch size", batch_size), ("sequence length", seq_len)):
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
@@ -78,6 +83,9 @@ class SequenceSampler:
         self._pin = self.device.type == "cuda"
         if self._pin and not torch.cuda.is_available():
             raise UserError(f"device {device} requested but CUDA is not available; use --device cpu")
+        if not 0.0 <= recent_fraction <= 1.0:
+            raise UserError(f"the recent fraction must be between 0 and 1, not {recent_fraction!r}")
+        self.recent_fraction, self.recent_from = float(recent_fraction), int(recent_from)
         self._rng = np.random.default_rng(seed)
         self._subset = None if episodes is None else self._check_subset(episodes)
         self._table_version = -1
@@ -128,6 +136,8 @@ class SequenceSampler:
         self._ep_starts = starts[long_enough]
         counts = lengths[long_enough] - self.seq_len + 1
         self._cum = np.cumsum(counts)  # valid starts, cumulated over the eligible episodes
+        older = int(np.searchsorted(long_enough, self.recent_from))  # eligible episodes before recent_from
+        self._older_starts = int(self._cum[older - 1]) if older > 0 else 0
         self._table_version = version
 
     @property
@@ -147,7 +157,12 @@ class SequenceSampler:
         if self._table_version != self.cache.episode_table()[0]:
             self._update_table()
         cum, episodes, ep_starts = self._cum, self._episodes, self._ep_starts
-        k = self._rng.integers(0, cum[-1], size=n)
+        total, older = int(cum[-1]), self._older_starts
+        if self.recent_fraction > 0 and 0 < older < total:
+            recent = self._rng.random(n) < max(self.recent_fraction, (total - older) / total)
+            k = np.where(recent, self._rng.integers(older, total, size=n), self._rng.integers(0, older, size=n))
+        else:
+            k = self._rng.integers(0, total, size=n)
         j = np.searchsorted(cum, k, side="right")
         offsets = k - np.where(j > 0, cum[j - 1], 0)
         return episodes[j], offsets, ep_starts[j] + offsets

@@ -24,6 +24,7 @@ from mvd_pipeline.image_size import IMAGE_SIZE
 from mvd_pipeline.views import check_views
 
 __all__ = [
+    "ANGLE_STATE_GROUPS",
     "TASKS",
     "TASK_SIMULATOR",
     "MultiViewEnv",
@@ -49,6 +50,9 @@ _LIFT_DT = 0.05  # robosuite control_freq=20 Hz (25 physics substeps of 2 ms ins
 # eef_quat_site (4), gripper = gripper_qpos (2), gripper_vel = gripper_qvel (2), then cube_pos (3),
 # cube_quat (4), gripper_to_cube = gripper_to_cube_pos (3).
 _REACHER_STATE = (("arm_angles", 2), ("to_target", 2), ("velocity", 2))
+# State groups that are hinge angles stored raw: the reacher's shoulder has no limit, so its angle
+# wraps past +-pi (measured: 5.0 in an expert episode). The probe reads them as their cos and sin.
+ANGLE_STATE_GROUPS = frozenset({"arm_angles"})
 _PENDULUM_STATE = (("orientation", 2), ("velocity", 1))
 _LIFT_STATE = (
     ("joint_pos", 7),

@@ -60,6 +60,10 @@ class WorldModelConfig:
     # (the PoE state against every view's crop), "per_view" (each view's own posterior state against
     # the other views' crops) or "both" (their mean). Overshooting always starts from the fused state.
     nce_anchor: str = "fused"
+    # Scale each projected state and embedding feature to unit variance over the batch before scoring
+    # (batch norm without its affine part), so that frames which differ in a few pixels still give
+    # scores that differ; see objectives.multiview_info_nce.
+    nce_standardize: bool = False
     nce_state: str = "sample"  # the scored state: "sample" (h, z) or "mean" (h, E[z]); see world_model.loss
     # PoE only: drop each view from the fusion with this probability per training sequence (at least
     # one is kept), while the NCE targets and the decoder still see every present view. Off in the

@@ -36,6 +36,7 @@ def multiview_info_nce(
     target_mask: torch.Tensor | None = None,
     anchor_valid: torch.Tensor | None = None,
     positive_mask: torch.Tensor | None = None,
+    standardize: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Multi-positive InfoNCE over projected scores.
 
@@ -44,11 +45,18 @@ def multiview_info_nce(
     views; anchor_valid (K, N) drops anchors. Positives of anchor (k, i) are targets[i, :], or only the
     views that positive_mask (K, 1 or N, V) allows (the others at step i are neither positive nor
     negative).
+    standardize: each projected feature is scaled to zero mean and unit variance over the batch
+    (anchors per k over the valid ones, targets over the present ones), as batch norm does.
     Returns (loss per k (K,), top-1 accuracy per k (K,)): accuracy counts an anchor correct when the
     best-scoring candidate among all N*V is one of its positives.
     """
     k, n, p = anchors.shape
     v = targets.shape[1]
+    if standardize:
+        anchors = _standardize(anchors, None if anchor_valid is None else anchor_valid[..., None], dim=1)
+        targets = _standardize(
+            targets.reshape(1, n * v, p), None if target_mask is None else target_mask.reshape(1, n * v, 1), dim=1
+        ).reshape(n, v, p)
     scores = (anchors.reshape(k * n, p) @ targets.reshape(n * v, p).T).float() / math.sqrt(p)
     scores = scores.reshape(k, n, n, v)
     eye = torch.eye(n, dtype=torch.bool, device=scores.device)[None, :, :, None]
@@ -77,11 +85,24 @@ def multiview_info_nce(
     return (per_anchor * w).sum(-1) / denom, (correct * w).sum(-1) / denom
 
 
+def _standardize(x: torch.Tensor, valid: torch.Tensor | None, dim: int, eps: float = 1e-8) -> torch.Tensor:
+    """x scaled to zero mean, unit variance along `dim` over the entries that `valid` keeps."""
+    x = x.float()
+    w = torch.ones_like(x[..., :1]) if valid is None else valid.to(x.dtype)
+    count = w.sum(dim, keepdim=True).clamp(min=1.0)
+    mean = (x * w).sum(dim, keepdim=True) / count
+    var = ((x - mean).square() * w).sum(dim, keepdim=True) / count
+    return (x - mean) * torch.rsqrt(var + eps)
+
+
 class ContrastiveHead(nn.Module):
     """State and embedding projections plus the auxiliary linear dynamics for overshooting."""
 
-    def __init__(self, feat_dim: int, embed_dim: int, action_dim: int, dim: int, overshooting: int):
+    def __init__(
+        self, feat_dim: int, embed_dim: int, action_dim: int, dim: int, overshooting: int, standardize: bool = False
+    ):
         super().__init__()
+        self.standardize = standardize
         self.state_proj = nn.Linear(feat_dim, dim)
         self.embed_proj = nn.Linear(embed_dim, dim)
         self.overshooting = overshooting
@@ -119,7 +140,9 @@ class ContrastiveHead(nn.Module):
         others = ~torch.eye(v, dtype=torch.bool, device=crop_embed.device)[:, None, :]  # (V, 1, V)
         mask = None if target_mask is None else target_mask.reshape(b * t, v)
         valid = None if mask is None else mask.T  # an absent view has no state of its own
-        loss, accuracy = multiview_info_nce(anchors, targets, mask, valid, positive_mask=others)
+        loss, accuracy = multiview_info_nce(
+            anchors, targets, mask, valid, positive_mask=others, standardize=self.standardize
+        )
         return loss.mean(), accuracy.mean()
 
     def loss(self, feat, crop_embed, action, is_first, target_mask=None):
@@ -135,6 +158,7 @@ class ContrastiveHead(nn.Module):
             targets,
             None if target_mask is None else target_mask.reshape(b * t, v),
             None if kk == 1 else valid.reshape(kk, b * t),
+            standardize=self.standardize,
         )
 
 

@@ -51,7 +51,9 @@ class WorldModel(nn.Module):
         self.reward_head = MLP(feat, c.mlp_units, c.mlp_layers, 1, c.act, c.norm)
         self.continue_head = MLP(feat, c.mlp_units, c.mlp_layers, 1, c.act, c.norm) if c.continue_head else None
         self.contrastive_head = (
-            ContrastiveHead(feat, self.encoder.out_dim, action_dim, c.contrastive_dim, c.overshooting)
+            ContrastiveHead(
+                feat, self.encoder.out_dim, action_dim, c.contrastive_dim, c.overshooting, c.nce_standardize
+            )
             if self.contrastive
             else None
         )

@@ -9,6 +9,9 @@ dimension on some episodes, then scores it on *other* episodes:
     R^2 of a group = 1 - SSE / SST,  summed over the group's dimensions and the scored steps,
     SST around the scored steps' own mean.
 
+An angle group that wraps (`envs.ANGLE_STATE_GROUPS`: the reacher's joint angles) is scored as the
+cos and sin of its angles.
+
 1 means the state is a linear function of the features; 0 is what always answering the scored steps'
 mean gets; below 0 is worse than that. A group is a named part of the state (`TaskSpec.state_groups`, stored as the
 dataset's `observation.state` names "group.i"); without names the whole state is one group "state".
@@ -296,6 +299,24 @@ def mean_r2(r2: dict[str, float]) -> float:
     return float(np.mean(values)) if values else float("nan")
 
 
+def probe_targets(ys: Sequence[np.ndarray], groups: Groups) -> tuple[list[np.ndarray], Groups]:
+    """The states the probe scores: every angle group (`envs.ANGLE_STATE_GROUPS`) as the cos and the sin
+    of each angle, since a raw angle that wraps puts one pose at two far-apart values."""
+    from mvd_pipeline.envs import ANGLE_STATE_GROUPS
+
+    if not any(name in ANGLE_STATE_GROUPS for name, _ in groups):
+        return list(ys), list(groups)
+    bounds = np.cumsum([0] + [size for _, size in groups])
+    out = []
+    for y in ys:
+        parts = []
+        for (name, _), lo, hi in zip(groups, bounds[:-1], bounds[1:]):
+            part = np.asarray(y, np.float64)[:, lo:hi]
+            parts += [np.cos(part), np.sin(part)] if name in ANGLE_STATE_GROUPS else [part]
+        out.append(np.concatenate(parts, 1))
+    return out, [(name, 2 * size if name in ANGLE_STATE_GROUPS else size) for name, size in groups]
+
+
 def fit_and_score(
     fit_x: Sequence[np.ndarray],
     fit_y: Sequence[np.ndarray],
@@ -304,6 +325,8 @@ def fit_and_score(
     groups: Groups,
 ) -> tuple[dict[str, float], Ridge]:
     """Fit on the fit episodes (lists of (L, F) / (L, S)), score per group on the score episodes."""
+    fit_y, _ = probe_targets(fit_y, groups)
+    score_y, groups = probe_targets(score_y, groups)
     episode = np.concatenate([np.full(len(a), i) for i, a in enumerate(fit_x)])
     ridge = fit_ridge(np.concatenate(fit_x), np.concatenate(fit_y), episode, groups)
     y = np.concatenate(score_y)
@@ -317,6 +340,7 @@ def cross_validated_r2(
     predicted by a probe fit on the others; R^2 over all the pooled predictions. Needs 2+ episodes."""
     if len(xs) < MIN_EPISODES:
         raise UserError(f"the probe needs at least {MIN_EPISODES} episodes, not {len(xs)}")
+    ys, groups = probe_targets(ys, groups)
     k = min(len(xs), folds)
     preds = [None] * len(xs)
     for fold in range(k):

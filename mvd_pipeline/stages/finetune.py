@@ -223,7 +223,14 @@ def _finetune(
         if cache.action_dim != agent.action_dim:
             raise UserError(f"dataset {dataset} has {cache.action_dim}-dim actions, the model {agent.action_dim}")
         sampler = SequenceSampler(
-            cache, train.batch_size, train.seq_len, seed=train.seed + counters["env_steps"], device=device, prefetch=0
+            cache,
+            train.batch_size,
+            train.seq_len,
+            seed=train.seed + counters["env_steps"],
+            device=device,
+            prefetch=0,
+            recent_fraction=ft.online_fraction,
+            recent_from=cache.num_episodes - counters["episodes"],  # the first episode this run collected
         )
         policy = AgentPolicy(agent, views, deterministic=False, exploration_noise=ft.exploration_noise)
         extra = {

@@ -439,6 +439,30 @@ def test_windows_never_cross_episodes_and_starts_are_uniform(handmade_cache):
     assert chisquare(observed).pvalue > 1e-4
 
 
+def test_recent_fraction_draws_that_share_from_the_newer_episodes_and_never_less_than_uniform(handmade_cache):
+    # episodes [12, 7, 20, 3, 5] at T = 5: valid starts 8, 3, 16, 0, 1; "recent" = episodes >= 2 (17 of 28)
+    def share_of_recent(fraction, recent_from=2):
+        with pytest.warns(UserWarning, match="shorter"):
+            sampler = SequenceSampler(
+                handmade_cache, 400, 5, seed=3, prefetch=0, recent_fraction=fraction, recent_from=recent_from
+            )
+        episodes = np.concatenate([sampler.draw_starts(400)[0] for _ in range(10)])
+        return (episodes >= recent_from).mean(), episodes
+
+    uniform, _ = share_of_recent(0.0)
+    assert abs(uniform - 17 / 28) < 0.03
+    high, episodes = share_of_recent(0.9)
+    assert abs(high - 0.9) < 0.03
+    recent = episodes[episodes >= 2]  # within the recent episodes, still uniform over their starts
+    assert abs((recent == 2).mean() - 16 / 17) < 0.03
+    low, _ = share_of_recent(0.2)  # below the uniform share: uniform
+    assert abs(low - 17 / 28) < 0.03
+    none_yet, _ = share_of_recent(0.9, recent_from=5)  # no recent episode yet: uniform over the old
+    assert none_yet == 0.0
+    with pytest.raises(UserError, match="between 0 and 1"):
+        SequenceSampler(handmade_cache, 4, 5, prefetch=0, recent_fraction=1.5)
+
+
 @SHORT_EPISODE
 def test_sampling_is_seeded_with_or_without_prefetch(handmade_cache):
     def batches(seed, prefetch):

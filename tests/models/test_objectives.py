@@ -65,6 +65,34 @@ def test_info_nce_invariant_to_view_order():
     torch.testing.assert_close(acc_a, acc_b)
 
 
+def test_standardized_nce_sees_through_a_shared_offset_and_per_feature_scale():
+    # Frames that differ in a few pixels give embeddings = a large common part + a small varying one.
+    # Standardised, the loss is that of the varying part alone, whatever the offset and the per-feature
+    # scale (missing targets and invalid anchors count in no statistic); raw, it sits near chance.
+    g = torch.Generator().manual_seed(4)
+    anchors, targets = torch.randn(2, 24, 8, generator=g), torch.randn(24, 2, 8, generator=g)
+    targets = targets + anchors[0, :, None, :]  # positives correlate with the anchors
+    mask = torch.rand(24, 2, generator=g) > 0.3
+    mask[:, 0] = True
+    valid = torch.rand(2, 24, generator=g) > 0.2
+    scale, offset = torch.rand(8, generator=g) * 1e-2 + 1e-3, torch.randn(8, generator=g) * 50
+
+    def loss(a, t, standardize):
+        return multiview_info_nce(a, t, mask, valid, standardize=standardize)[0]
+
+    reference = loss(anchors, targets, True)
+    squeezed = loss(anchors * scale + offset, targets * scale - offset, True)
+    torch.testing.assert_close(squeezed, reference, rtol=1e-3, atol=1e-3)
+    assert reference[0] < math.log(24 * 2) - 0.5  # the varying part is informative (k = 0 correlates)
+    raw = loss(anchors * scale + offset, targets * scale - offset, False)
+    assert raw[0] - reference[0] > 0.5  # unstandardised, the offset and the tiny scale drown it
+    # what lies outside the masks changes nothing
+    targets_moved, anchors_moved = targets.clone(), anchors.clone()
+    targets_moved[~mask] = 1e3
+    anchors_moved[~valid] = -1e3
+    torch.testing.assert_close(loss(anchors_moved, targets_moved, True), reference)
+
+
 def _head_inputs(k: int):
     torch.manual_seed(0)
     head = ContrastiveHead(feat_dim=10, embed_dim=7, action_dim=2, dim=6, overshooting=k)

@@ -81,6 +81,22 @@ def test_r2_by_group_sums_over_the_groups_dimensions():
     assert "n/a" in table and "0.800" in table
 
 
+def test_a_wrapping_angle_is_probed_as_its_cos_and_sin():
+    # Features that know the pose (cos, sin of an angle that winds past +-pi, as the reacher's shoulder):
+    # scored raw, the probe would be wrong by 2 pi on every wound step; as cos and sin it is right.
+    rng = np.random.default_rng(1)
+    angles = [np.cumsum(rng.normal(0.0, 0.3, (80, 1)), 0) + rng.uniform(-3, 3) for _ in range(8)]
+    feats = [np.concatenate([np.cos(a), np.sin(a), rng.normal(size=(80, 4))], 1) for a in angles]
+    assert max(np.abs(a).max() for a in angles) > 2 * np.pi  # the walk does wind around
+    for groups in ([("arm_angles", 1)], [("arm_angles", 1), ("other", 1)]):
+        ys = angles if len(groups) == 1 else [np.concatenate([a, f[:, 2:3]], 1) for a, f in zip(angles, feats)]
+        r2, _ = fit_and_score(feats[:6], ys[:6], feats[6:], ys[6:], groups)
+        assert r2["arm_angles"] > 0.99
+        assert cross_validated_r2(feats, ys, groups, folds=4)["arm_angles"] > 0.99
+    raw, _ = fit_and_score(feats[:6], angles[:6], feats[6:], angles[6:], [("angle", 1)])  # not an angle group
+    assert raw["angle"] < 0.5
+
+
 # ------------------------------------------------------------------------------------------------
 # Features and view masks
 
