@@ -172,6 +172,12 @@ def counters(run_dir: Path) -> dict:
     return state.get("counters", {"env_steps": 0, "episodes": 0, "updates": state["step"]})
 
 
+def recipe_args(args) -> list[str]:
+    """What every pretrain and finetune of the check is given: the recipe and its --set values."""
+    sets = [part for value in args.set for part in ("--set", value)]
+    return ["--recipe", args.recipe, "--quiet", "--device", "cpu", *sets]
+
+
 def lane_pretrain_finetune(task, method, args, dataset, out) -> dict:
     """pretrain -> eval -> finetune -> eval (+ probes), on a private copy of the mixed dataset."""
     logs = out / "logs"
@@ -179,7 +185,7 @@ def lane_pretrain_finetune(task, method, args, dataset, out) -> dict:
     copy_dataset(dataset, own)
     pre, ft = out / "pretrain", out / "finetune"
     started = time.time()
-    common = ["--recipe", args.recipe, "--quiet", "--device", "cpu"]
+    common = recipe_args(args)
     run(
         MVD
         + [
@@ -254,11 +260,7 @@ def lane_scratch(task, method, args, out) -> dict:
             str(dataset),
             "--out",
             str(out / "scratch"),
-            "--recipe",
-            args.recipe,
-            "--quiet",
-            "--device",
-            "cpu",
+            *recipe_args(args),
             "--set",
             f"finetune.max_minutes={args.pretrain_minutes + args.finetune_minutes}",
         ],
@@ -337,11 +339,14 @@ def main() -> None:
     parser.add_argument("--tasks", default="reacher_blind,pendulum_dual")
     parser.add_argument("--methods", default="mvdreamingv2,dreamingv2")
     parser.add_argument("--recipe", default="learn_small")
+    parser.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="a recipe value for every run (repeatable)"
+    )
     # Measured on pendulum_dual: finetuning from ~450 pretrain updates (4 min) stays at 0, from ~1,300-1,500
     # (14 min) it returns 333-693 within 2.5k-10k env steps; the offline model alone is exploited by its
     # actor (it predicts reward the env never gives), online episodes correct it.
-    parser.add_argument("--pretrain-minutes", type=float, default=14.0)
-    parser.add_argument("--finetune-minutes", type=float, default=6.0)
+    parser.add_argument("--pretrain-minutes", type=float, default=15.0)
+    parser.add_argument("--finetune-minutes", type=float, default=9.0)
     parser.add_argument("--expert-episodes", type=int, default=15)
     parser.add_argument("--random-episodes", type=int, default=15)
     # Measured (6 episodes each): pendulum's expert returns 877 / 838 / 801 / 34 at noise 0 / 0.3 / 0.5 / 1.0,
@@ -410,7 +415,7 @@ def main() -> None:
     total = (time.time() - started) / 60
 
     print(
-        f"\nlearning check ({args.recipe}; {args.episodes} evaluation episodes, the same seeds for every row; "
+        f"\nlearning check ({' '.join([args.recipe, *args.set])}; {args.episodes} evaluation episodes, the same seeds for every row; "
         f"{total:.1f} min in all)"
     )
     print(f"{'task':14s} {'method':13s} {'stage':9s} {'return':>16s} {'env steps':>9s} {'updates':>8s} {'minutes':>7s}")

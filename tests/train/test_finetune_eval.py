@@ -343,3 +343,43 @@ def test_finetune_from_a_run_takes_its_recipe_and_this_commands_settings(pretrai
     lines = refused.stderr.strip().splitlines()
     assert len(lines) == 1 and "world_model.deter = 64" in lines[0] and "--from-scratch" in lines[0], refused.stderr
     assert not (tmp_path / "o" / "checkpoints").exists()
+
+
+def test_online_fraction_trains_on_the_runs_own_episodes_once_it_has_one(pretrained, tmp_path, monkeypatch):
+    """online_fraction = 1: updates before the first new episode ends draw from the dataset; every
+    later one only from episodes this run collected, also after a resume (they stay its own)."""
+    from mvd_pipeline.config import load_recipe
+    from mvd_pipeline.data.sampler import SequenceSampler
+    from mvd_pipeline.stages.finetune import finetune
+
+    dataset_src, run = pretrained
+    dataset = tmp_path / "t" / "pend"
+    shutil.copytree(dataset_src, dataset)
+    drawn: list[np.ndarray] = []
+    original = SequenceSampler.draw_starts
+
+    def draw_starts(self, n):
+        episodes, offsets, rows = original(self, n)
+        drawn.append(episodes.copy())
+        return episodes, offsets, rows
+
+    monkeypatch.setattr(SequenceSampler, "draw_starts", draw_starts)
+    settings = ["finetune.train_every=10", "finetune.online_fraction=1.0", f"finetune.episode_steps={STEPS}"]
+    for env_steps, resume in ((2 * STEPS, False), (3 * STEPS, True)):
+        recipe = load_recipe("smoke", [*settings, f"finetune.env_steps={env_steps}"], settings={"train.device": "cpu"})
+        drawn.clear()
+        finetune(
+            "pendulum_dual",
+            tmp_path / "ft",
+            recipe,
+            dataset,
+            from_run=None if resume else run,
+            resume=resume,
+            show_progress=False,
+        )
+        per_episode = STEPS // 10  # updates while one episode plays
+        if not resume:  # the 3 dataset episodes, then episode 3 (this run's first) once it is appended
+            assert all((d < 3).all() for d in drawn[:per_episode])
+            assert all((d == 3).all() for d in drawn[per_episode:]) and len(drawn) == 2 * per_episode
+        else:  # episodes 3 and 4 were this run's before the resume: still its own
+            assert all((d >= 3).all() for d in drawn) and len(drawn) == per_episode
