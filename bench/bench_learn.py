@@ -17,7 +17,7 @@ entropy at the start and the end, KL), checks the goals, and saves curves.png an
 Runs go JOBS at a time (default 2), each process with one torch thread: on two cores two one-thread
 runs do 1.7x the work of one two-thread run (measured: 87-97 ms against 78 ms per small update).
 
-Usage: .venv/bin/python bench/bench_learn.py [--pretrain-minutes 6] [--finetune-minutes 3]
+Usage: .venv/bin/python bench/bench_learn.py [--pretrain-minutes 15] [--finetune-minutes 9] [--set KEY=VALUE]
        [--tasks reacher_blind,pendulum_dual] [--methods mvdreamingv2,dreamingv2] [--out bench/out/learn]
 """
 
@@ -342,9 +342,9 @@ def main() -> None:
     parser.add_argument(
         "--set", action="append", default=[], metavar="KEY=VALUE", help="a recipe value for every run (repeatable)"
     )
-    # Measured on pendulum_dual: finetuning from ~450 pretrain updates (4 min) stays at 0, from ~1,300-1,500
-    # (14 min) it returns 333-693 within 2.5k-10k env steps; the offline model alone is exploited by its
-    # actor (it predicts reward the env never gives), online episodes correct it.
+    # Measured on pendulum_dual: finetuning from ~450-560 pretrain updates stays at 0; from ~1,350-1,500
+    # (15 min here) 7k env steps (9 min) return 437-530 on 10 seeds, 5k (6 min) returned 0. The offline
+    # model alone is exploited by its actor (it predicts reward the env never gives); online episodes fix it.
     parser.add_argument("--pretrain-minutes", type=float, default=15.0)
     parser.add_argument("--finetune-minutes", type=float, default=9.0)
     parser.add_argument("--expert-episodes", type=int, default=15)

@@ -169,6 +169,8 @@ def _finetune(
     get_task_spec(task)
     if ft.env_steps < 1 or ft.train_every < 1:
         raise UserError("finetune.env_steps and finetune.train_every must be at least 1")
+    if not 0.0 <= ft.online_fraction <= 1.0:
+        raise UserError(f"finetune.online_fraction must be between 0 and 1, not {ft.online_fraction}")
     out, dataset = Path(out), Path(dataset)
     if is_lerobot_dataset(dataset):
         check_metadata(dataset)  # before any model or simulator starts

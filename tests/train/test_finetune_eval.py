@@ -192,6 +192,23 @@ def test_bad_inputs(pretrained, mvd, tmp_path):
             ],
             "not an mvd checkpoint",
         ),
+        (
+            [
+                "finetune",
+                "--task",
+                "pendulum_dual",
+                "--from",
+                str(run),
+                "--dataset",
+                str(dataset),
+                "--out",
+                str(tmp_path / "o"),
+                "--set",
+                "finetune.online_fraction=1.5",
+                *SMOKE,
+            ],
+            "finetune.online_fraction must be between 0 and 1",
+        ),
     ):
         result = mvd(*args)
         assert result.returncode == 2, (args, result.stderr[-2000:])
