@@ -158,55 +158,30 @@ def test_eval_with_one_camera_and_drop_each_view(pretrained, mvd, tmp_path):
 
 def test_bad_inputs(pretrained, mvd, tmp_path):
     dataset, run = pretrained
+
+    def finetune(task: str, source: Path, data: Path, *extra: str) -> list[str]:
+        return [
+            "finetune",
+            "--task",
+            task,
+            "--from",
+            str(source),
+            "--dataset",
+            str(data),
+            "--out",
+            str(tmp_path / "o"),
+            *extra,
+            *SMOKE,
+        ]
+
     for args, needle in (
         (["eval", str(run), "--task", "reacher_blind"], "no camera"),
         (["eval", str(tmp_path), "--task", "pendulum_dual"], "not an mvd checkpoint"),
         (["eval", str(run), "--task", "pendulum_dual", "--views", "front"], "--views"),
+        (finetune("reacher_blind", run, tmp_path / "t" / "x"), "no camera"),
+        (finetune("pendulum_dual", tmp_path, dataset), "not an mvd checkpoint"),
         (
-            [
-                "finetune",
-                "--task",
-                "reacher_blind",
-                "--from",
-                str(run),
-                "--dataset",
-                str(tmp_path / "t" / "x"),
-                "--out",
-                str(tmp_path / "o"),
-                *SMOKE,
-            ],
-            "no camera",
-        ),
-        (
-            [
-                "finetune",
-                "--task",
-                "pendulum_dual",
-                "--from",
-                str(tmp_path),
-                "--dataset",
-                str(dataset),
-                "--out",
-                str(tmp_path / "o"),
-                *SMOKE,
-            ],
-            "not an mvd checkpoint",
-        ),
-        (
-            [
-                "finetune",
-                "--task",
-                "pendulum_dual",
-                "--from",
-                str(run),
-                "--dataset",
-                str(dataset),
-                "--out",
-                str(tmp_path / "o"),
-                "--set",
-                "finetune.online_fraction=1.5",
-                *SMOKE,
-            ],
+            finetune("pendulum_dual", run, dataset, "--set", "finetune.online_fraction=1.5"),
             "finetune.online_fraction must be between 0 and 1",
         ),
     ):
