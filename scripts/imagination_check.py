@@ -21,13 +21,16 @@ from mvd_pipeline.stages.agent_policy import AgentPolicy
 
 
 def predicted_rewards(agent, h, z, actions=None, horizon: int = 15) -> float:
-    """Sum of the reward head over `horizon` prior steps from (h, z): with `actions` (open loop) or
-    with the deterministic actor (closed loop)."""
-    wm, total = agent.world_model, 0.0
+    """Sum of the reward head over `horizon` prior steps from (h, z): with `actions` (open loop,
+    `Agent.imagine`) or with the deterministic actor (closed loop)."""
+    wm = agent.world_model
     with torch.no_grad(), agent.autocast():
-        for k in range(horizon):
-            action = actions[k] if actions is not None else agent.behavior.actor(wm.feat(h, z), True)
-            h, z = wm.rssm.img_step(h, z, action)
+        if actions is not None:
+            states = agent.imagine({"deter": h, "stoch": z}, torch.cat(actions)[None])
+            return float(wm.reward(wm.feat(states["deter"], states["stoch"])).float().sum())
+        total = 0.0
+        for _ in range(horizon):
+            h, z = wm.rssm.img_step(h, z, agent.behavior.actor(wm.feat(h, z), True))
             total += float(wm.reward(wm.feat(h, z)).float())
     return total
 

@@ -309,9 +309,9 @@ def probe_targets(ys: Sequence[np.ndarray], groups: Groups) -> tuple[list[np.nda
     bounds = np.cumsum([0] + [size for _, size in groups])
     out = []
     for y in ys:
-        parts = []
+        y, parts = np.asarray(y, np.float64), []
         for (name, _), lo, hi in zip(groups, bounds[:-1], bounds[1:]):
-            part = np.asarray(y, np.float64)[:, lo:hi]
+            part = y[:, lo:hi]
             parts += [np.cos(part), np.sin(part)] if name in ANGLE_STATE_GROUPS else [part]
         out.append(np.concatenate(parts, 1))
     return out, [(name, 2 * size if name in ANGLE_STATE_GROUPS else size) for name, size in groups]
