@@ -22,6 +22,7 @@ import dataclasses
 import torch
 from torch import nn
 
+from mvd_pipeline.errors import UserError
 from mvd_pipeline.models.behavior import ActorCritic
 from mvd_pipeline.models.config import AgentConfig
 from mvd_pipeline.models.fusion import check_view_mask
@@ -35,6 +36,11 @@ class Agent(nn.Module):
         super().__init__()
         self.method, self.num_views, self.action_dim, self.image_size = method, num_views, action_dim, image_size
         self.config = config
+        if config.behavior.reward_pessimism > 0 and config.world_model.reward_heads < 2:
+            raise UserError(
+                f"behavior.reward_pessimism = {config.behavior.reward_pessimism} reads the spread of the reward "
+                "heads, but world_model.reward_heads is 1: set world_model.reward_heads to 2 or more"
+            )
         self.world_model = WorldModel(config.world_model, num_views, action_dim, image_size)
         self.behavior = ActorCritic(self.world_model.feat_dim, action_dim, config.behavior)
 

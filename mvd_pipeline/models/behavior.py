@@ -7,7 +7,8 @@ REINFORCE, plus an entropy bonus; the critic regresses the returns. Both see fea
 
 Time indexing (ours, explicit): s_0 is the start state, a_i ~ actor(s_i), s_{i+1} = prior(s_i, a_i),
 and the reward of that transition is the reward head at s_{i+1} (the head predicts r_t, the reward
-received on arriving at x_t). Returns for i = 0..H-1:
+received on arriving at x_t; with several heads, their mean less reward_pessimism times their
+spread). Returns for i = 0..H-1:
     R_i = r_{i+1} + gamma c_{i+1} [(1 - lambda) v(s_{i+1}) + lambda R_{i+1}],   R_H = v(s_H),
 with c the predicted continuation (1 without a continuation head). Loss weights are the cumulative
 discounts prod_{j<=i} gamma c_j (gamma^i without a head), as in DreamerV2.
@@ -112,14 +113,17 @@ class ActorCritic(nn.Module):
         """h, z: (N, ...) detached start states. Returns (actor_loss, critic_loss, metrics)."""
         c = self.config
         feats, pre_tanh, mean, std = self.imagine(world_model, h, z, c.horizon)
-        reward = world_model.reward(feats[1:])  # (H, N): r_{i+1}
+        rewards = world_model.reward_ensemble(feats[1:])  # (E, H, N): r_{i+1} from every head
+        reward = rewards.mean(0)
+        spread = rewards.std(0) if rewards.shape[0] > 1 else torch.zeros_like(reward)
+        imagined = reward - c.reward_pessimism * spread
         if world_model.continue_head is not None:
             cont = torch.sigmoid(world_model.continue_head(feats[1:]).squeeze(-1).float())
         else:
             cont = torch.ones_like(reward)
         discount = c.discount * cont
         target_value = self.target_critic(feats)  # (H+1, N)
-        returns = lambda_return(reward, target_value[1:], discount, c.return_lambda)  # (H, N)
+        returns = lambda_return(imagined, target_value[1:], discount, c.return_lambda)  # (H, N)
         first = torch.ones_like(discount[:1]) if start_continue is None else start_continue[None].float()
         weight = torch.cumprod(torch.cat([first, discount[:-1]], 0), 0).detach()  # (H, N)
 
@@ -138,6 +142,7 @@ class ActorCritic(nn.Module):
             "critic_loss": critic_loss,
             "actor_entropy": entropy.mean(),
             "imagined_reward": reward.mean(),
+            "imagined_reward_spread": spread.mean(),
             "imagined_return": returns.mean(),
             "value": value.mean(),
         }

@@ -47,6 +47,9 @@ class WorldModelConfig:
     # --- reconstruction / heads ---
     image_loss_scale: float = 1.0
     reward_loss_scale: float = 1.0
+    # Reward heads, each from its own initialisation and trained on the same targets. They agree where
+    # the data was and spread apart where it was not; behavior.reward_pessimism reads that spread.
+    reward_heads: int = 1
     continue_head: bool = False  # predict 1 - is_terminal (DMC never terminates: off, as DreamerV2)
     continue_loss_scale: float = 1.0
 
@@ -94,6 +97,10 @@ class BehaviorConfig:
     actor_init_std: float = 1.0
     actor_entropy: float = 1e-4
     reinforce_mix: float = 0.0  # 0: pure dynamics backprop (DreamerV2 DMC); 1: pure REINFORCE
+    # Imagined reward = mean - this * std over the world model's reward heads (MOPO's penalty, Yu et
+    # al. 2020, on the reward only), so an actor trained on an offline model cannot profit from states
+    # the data never showed. 0: off (Dreamer). Needs world_model.reward_heads >= 2.
+    reward_pessimism: float = 0.0
     target_update_every: int = 100  # hard copy of the critic every 100 updates (DreamerV2)
     target_update_fraction: float = 1.0  # 1: copy; < 1: EMA step of this size at each update
     actor_lr: float = 8e-5

@@ -48,7 +48,13 @@ class WorldModel(nn.Module):
         feat = self.rssm.feat_dim
         self.feat_dim = feat
         self.decoder = ConvDecoder(feat, 3 * num_views, c.cnn_depth, image_size, c.act, c.cnn_norm)
+        if c.reward_heads < 1:
+            raise UserError(f"world_model.reward_heads is {c.reward_heads}; it needs at least 1")
         self.reward_head = MLP(feat, c.mlp_units, c.mlp_layers, 1, c.act, c.norm)
+        # The other members of the reward ensemble; the first keeps its name, so one-head checkpoints load.
+        self.extra_reward_heads = nn.ModuleList(
+            MLP(feat, c.mlp_units, c.mlp_layers, 1, c.act, c.norm) for _ in range(c.reward_heads - 1)
+        )
         self.continue_head = MLP(feat, c.mlp_units, c.mlp_layers, 1, c.act, c.norm) if c.continue_head else None
         self.contrastive_head = (
             ContrastiveHead(
@@ -97,8 +103,14 @@ class WorldModel(nn.Module):
         out = out.reshape(*lead, self.num_views, 3, self.image_size, self.image_size)
         return (out + 0.5).clamp(0.0, 1.0)
 
+    def reward_ensemble(self, feat: torch.Tensor) -> torch.Tensor:
+        """feat (..., F) -> every reward head's prediction (E, ...)."""
+        heads = (self.reward_head, *self.extra_reward_heads)
+        return torch.stack([head(feat).squeeze(-1).float() for head in heads])
+
     def reward(self, feat: torch.Tensor) -> torch.Tensor:
-        return self.reward_head(feat).squeeze(-1).float()
+        """The predicted reward: the mean of the reward heads."""
+        return self.reward_ensemble(feat).mean(0)
 
     # ----- training loss -----
 
@@ -138,7 +150,7 @@ class WorldModel(nn.Module):
         feat = self.feat(h, z)
         latent = self.rssm.latent
         kl_loss, kl = latent.kl_loss(post, prior, self.free_nats, c.kl_balance)
-        reward_loss = 0.5 * (self.reward(feat) - reward).square().mean()
+        reward_loss = 0.5 * (self.reward_ensemble(feat) - reward).square().mean()  # every head on its own
         metrics = {
             "kl": kl,
             "kl_loss": kl_loss,

@@ -1,6 +1,10 @@
+import dataclasses
+
 import pytest
 import torch
+from helpers_models import tiny_config
 
+from mvd_pipeline.models import build_agent
 from mvd_pipeline.models.behavior import Actor, ActorCritic, lambda_return
 from mvd_pipeline.models.config import BehaviorConfig
 
@@ -58,3 +62,65 @@ def test_target_critic_copies_every_n_updates():
         ac.update_target()  # copies when the count before the call is 0, 3, 6
         assert differs() == (step % 3 != 0), step
     assert int(ac.updates) == 7
+
+
+def _reward_ensemble_model(heads: int, pessimism: float = 0.0):
+    config = tiny_config()
+    config = dataclasses.replace(
+        config,
+        world_model=dataclasses.replace(config.world_model, reward_heads=heads),
+        behavior=dataclasses.replace(config.behavior, reward_pessimism=pessimism),
+    )
+    return build_agent("mvdreamingv2", 2, 2, 16, config)
+
+
+def test_reward_heads_agree_where_the_data_was_and_spread_apart_off_it():
+    torch.manual_seed(0)
+    wm = _reward_ensemble_model(heads=4).world_model
+
+    def states(n, scale=1.0, offset=0.0):
+        feat = torch.randn(n, wm.feat_dim) * scale + offset
+        return feat, torch.sigmoid(feat[:, :4].sum(-1))
+
+    feat, reward = states(2048)
+    opt = torch.optim.Adam(wm.parameters(), lr=3e-3)
+    for _ in range(300):
+        opt.zero_grad()
+        (wm.reward_ensemble(feat) - reward).square().mean().backward()
+        opt.step()
+    held_out, held_out_reward = states(512)
+    with torch.no_grad():
+        near = wm.reward_ensemble(held_out)
+        far = wm.reward_ensemble(states(512, scale=4.0, offset=3.0)[0])
+        torch.testing.assert_close(wm.reward(held_out), near.mean(0))
+    assert (near.mean(0) - held_out_reward).abs().mean() < 0.15  # the heads learned the data
+    assert near.std(0).mean() < 0.3 * far.std(0).mean()  # measured 0.06 against 0.37
+
+
+def test_reward_pessimism_takes_the_heads_spread_off_every_imagined_return():
+    agent = _reward_ensemble_model(heads=3)
+    h, z = agent.world_model.rssm.initial(32, torch.device("cpu"))
+    h, z = h + torch.randn_like(h), z  # start states that differ
+    metrics = {}
+    for pessimism in (0.0, 2.0):
+        agent.behavior.config = dataclasses.replace(agent.behavior.config, reward_pessimism=pessimism)
+        torch.manual_seed(1)  # the same imagined trajectories
+        metrics[pessimism] = agent.behavior.loss(agent.world_model, h, z)[2]
+    spread = metrics[2.0]["imagined_reward_spread"]
+    assert spread > 0
+    torch.testing.assert_close(metrics[0.0]["imagined_reward"], metrics[2.0]["imagined_reward"])
+    # R_i holds r_{i+1} with weight 1 and later rewards with positive weights, so the penalty takes at
+    # least 2 * spread off the mean return.
+    drop = metrics[0.0]["imagined_return"] - metrics[2.0]["imagined_return"]
+    assert drop >= 2.0 * spread - 1e-5
+
+
+def test_reward_pessimism_without_an_ensemble_is_refused_and_one_head_keeps_its_checkpoint_names():
+    from mvd_pipeline.errors import UserError
+
+    with pytest.raises(UserError, match="world_model.reward_heads"):
+        _reward_ensemble_model(heads=1, pessimism=1.0)
+    with pytest.raises(UserError, match="at least 1"):
+        _reward_ensemble_model(heads=0)
+    names = [k for k in _reward_ensemble_model(heads=1).state_dict() if "reward" in k]
+    assert names and all(k.startswith("world_model.reward_head.") for k in names)
