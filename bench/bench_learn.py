@@ -291,6 +291,8 @@ def diagnostics(stage: dict, episode_steps: int) -> dict:
     if train:
         out["actor_entropy_first"], out["actor_entropy_last"] = train[0]["actor_entropy"], train[-1]["actor_entropy"]
         out["imagined_reward_per_step"] = train[-1]["imagined_reward"]
+        if train[-1].get("imagined_reward_spread"):  # an ensemble of reward heads (world_model.reward_heads)
+            out["imagined_reward_spread"] = train[-1]["imagined_reward_spread"]
         out["kl"] = train[-1].get("kl")
     if held:
         out["held_out_reward_mse"] = held[-1]["reward_mse"]

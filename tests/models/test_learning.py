@@ -12,6 +12,7 @@ import torch
 from helpers_synthetic import SIZE, circle_batch
 
 from mvd_pipeline.models import METHODS, AgentConfig, BehaviorConfig, Learner, WorldModelConfig, build_agent
+from mvd_pipeline.models.objectives import multiview_info_nce
 
 pytestmark = pytest.mark.slow  # hundreds of world-model updates for each of the six methods
 
@@ -65,10 +66,11 @@ def train_and_score(method: str, blank: bool = False, updates: int = UPDATES, **
         # retrieval: the filtered state scored against every step's (uncropped) view embeddings
         with torch.no_grad():
             head = wm.contrastive_head
-            anchors = head.state_proj(feat).reshape(b * T, -1)
-            targets = head.embed_proj(embed).reshape(b * T * wm.experts, -1)
-            best_step = (anchors @ targets.T).argmax(-1) // wm.experts
-        out["retrieval"] = float((best_step == torch.arange(b * T)).float().mean())
+            anchors = head.state_proj(feat).reshape(1, b * T, -1)
+            targets = head.embed_proj(embed).reshape(b * T, wm.experts, -1)
+            # accuracy: the best-scoring of all steps' views is one of the anchor's own step
+            _, retrieval = multiview_info_nce(anchors, targets, standardize=head.standardize)
+        out["retrieval"] = float(retrieval[0])
         out["chance"] = 1.0 / (b * T)
     print(method, "blank" if blank else "", {k: round(v, 4) for k, v in out.items()})
     return out
@@ -81,6 +83,14 @@ def test_every_method_learns_an_image_dependent_reward(method):
     if "retrieval" in score:
         # measured 5-47x chance (mvdreamingv2 is the weakest, 5-10x, and varies with the thread count)
         assert score["retrieval"] > 3 * score["chance"], score
+
+
+@pytest.mark.parametrize("method", ["mvdreamingv2", "dreamingv2"])
+def test_contrastive_methods_learn_with_standardized_nce_scores(method):
+    # world_model.nce_standardize, the setting of the reacher learning check
+    score = train_and_score(method, nce_standardize=True)
+    assert score["reward_ratio"] < 0.15, score
+    assert score["retrieval"] > 3 * score["chance"], score
 
 
 def test_a_model_that_cannot_see_fails_the_check():
