@@ -53,8 +53,8 @@ def multiview_info_nce(
     k, n, p = anchors.shape
     v = targets.shape[1]
     if standardize:
-        anchors = _standardize(anchors, None if anchor_valid is None else anchor_valid[..., None], dim=1)
-        targets = _standardize(
+        anchors = standardize_features(anchors, None if anchor_valid is None else anchor_valid[..., None], dim=1)
+        targets = standardize_features(
             targets.reshape(1, n * v, p), None if target_mask is None else target_mask.reshape(1, n * v, 1), dim=1
         ).reshape(n, v, p)
     scores = (anchors.reshape(k * n, p) @ targets.reshape(n * v, p).T).float() / math.sqrt(p)
@@ -85,7 +85,7 @@ def multiview_info_nce(
     return (per_anchor * w).sum(-1) / denom, (correct * w).sum(-1) / denom
 
 
-def _standardize(x: torch.Tensor, valid: torch.Tensor | None, dim: int, eps: float = 1e-8) -> torch.Tensor:
+def standardize_features(x: torch.Tensor, valid: torch.Tensor | None, dim: int, eps: float = 1e-8) -> torch.Tensor:
     """x scaled to zero mean, unit variance along `dim` over the entries that `valid` keeps."""
     x = x.float()
     w = torch.ones_like(x[..., :1]) if valid is None else valid.to(x.dtype)

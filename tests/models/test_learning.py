@@ -12,7 +12,7 @@ import torch
 from helpers_synthetic import SIZE, circle_batch
 
 from mvd_pipeline.models import METHODS, AgentConfig, BehaviorConfig, Learner, WorldModelConfig, build_agent
-from mvd_pipeline.models.objectives import multiview_info_nce
+from mvd_pipeline.models.objectives import standardize_features
 
 pytestmark = pytest.mark.slow  # hundreds of world-model updates for each of the six methods
 
@@ -66,11 +66,12 @@ def train_and_score(method: str, blank: bool = False, updates: int = UPDATES, **
         # retrieval: the filtered state scored against every step's (uncropped) view embeddings
         with torch.no_grad():
             head = wm.contrastive_head
-            anchors = head.state_proj(feat).reshape(1, b * T, -1)
-            targets = head.embed_proj(embed).reshape(b * T, wm.experts, -1)
-            # accuracy: the best-scoring of all steps' views is one of the anchor's own step
-            _, retrieval = multiview_info_nce(anchors, targets, standardize=head.standardize)
-        out["retrieval"] = float(retrieval[0])
+            anchors = head.state_proj(feat).reshape(b * T, -1)
+            targets = head.embed_proj(embed).reshape(b * T * wm.experts, -1)
+            if head.standardize:  # scored as training scores them (world_model.nce_standardize)
+                anchors, targets = (standardize_features(x, None, dim=0) for x in (anchors, targets))
+            best_step = (anchors @ targets.T).argmax(-1) // wm.experts
+        out["retrieval"] = float((best_step == torch.arange(b * T)).float().mean())
         out["chance"] = 1.0 / (b * T)
     print(method, "blank" if blank else "", {k: round(v, 4) for k, v in out.items()})
     return out
