@@ -39,7 +39,7 @@ class Agent(nn.Module):
         if config.behavior.reward_pessimism > 0 and config.world_model.reward_heads < 2:
             raise UserError(
                 f"behavior.reward_pessimism = {config.behavior.reward_pessimism} reads the spread of the reward "
-                "heads, but world_model.reward_heads is 1: set world_model.reward_heads to 2 or more"
+                f"heads, but world_model.reward_heads is {config.world_model.reward_heads}: set it to 2 or more"
             )
         self.world_model = WorldModel(config.world_model, num_views, action_dim, image_size)
         self.behavior = ActorCritic(self.world_model.feat_dim, action_dim, config.behavior)

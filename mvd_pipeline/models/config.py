@@ -99,7 +99,8 @@ class BehaviorConfig:
     reinforce_mix: float = 0.0  # 0: pure dynamics backprop (DreamerV2 DMC); 1: pure REINFORCE
     # Imagined reward = mean - this * std over the world model's reward heads (MOPO's penalty, Yu et
     # al. 2020, on the reward only), so an actor trained on an offline model cannot profit from states
-    # the data never showed. 0: off (Dreamer). Needs world_model.reward_heads >= 2.
+    # the data never showed. 0: off (Dreamer). Needs world_model.reward_heads >= 2. Measured on reacher it
+    # changes nothing: the heads agree on the states the actor exploits (README, Does it learn?).
     reward_pessimism: float = 0.0
     target_update_every: int = 100  # hard copy of the critic every 100 updates (DreamerV2)
     target_update_fraction: float = 1.0  # 1: copy; < 1: EMA step of this size at each update
