@@ -14,8 +14,6 @@ from helpers_synthetic import SIZE, circle_batch
 from mvd_pipeline.models import METHODS, AgentConfig, BehaviorConfig, Learner, WorldModelConfig, build_agent
 from mvd_pipeline.models.objectives import standardize_features
 
-pytestmark = pytest.mark.slow  # hundreds of world-model updates for each of the six methods
-
 B, T = 16, 16
 UPDATES = 300
 HELD_OUT = 8  # sequences; retrieval among 128 steps (many more would hold indistinguishable frames)
@@ -86,6 +84,7 @@ def test_every_method_learns_an_image_dependent_reward(method):
         assert score["retrieval"] > 3 * score["chance"], score
 
 
+@pytest.mark.slow  # beyond the six methods' check, which the fast suite keeps
 @pytest.mark.parametrize("method", ["mvdreamingv2", "dreamingv2"])
 def test_contrastive_methods_learn_with_standardized_nce_scores(method):
     # world_model.nce_standardize, the setting of the reacher learning check
