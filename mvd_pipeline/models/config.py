@@ -38,6 +38,9 @@ class WorldModelConfig:
     # --- latent distributions ---
     min_std: float = 0.1  # Gaussian: softplus(std) + min_std, keeps precisions <= 1/min_std^2
     unimix: float = 0.01  # categorical: probs = (1 - unimix) * softmax + unimix / classes
+    # Categorical PoE: "mean" averages the views' class probabilities (the paper's V2 rule); "product"
+    # multiplies them (normalised), so a view that cannot see a thing does not dilute one that can.
+    categorical_fusion: str = "mean"
 
     # --- KL ---
     kl_scale: float = 1.0

@@ -42,11 +42,29 @@ def fuse_gaussian_experts(
     return fused_mean, fused_std
 
 
-def fuse_categorical_experts(probs: torch.Tensor, mask: torch.Tensor | None = None, check: bool = True) -> torch.Tensor:
-    """Average of class probabilities over V experts, on (..., V, N, C) tensors (the paper's V2 rule)."""
+CATEGORICAL_RULES = ("mean", "product")
+
+
+def fuse_categorical_experts(
+    probs: torch.Tensor, mask: torch.Tensor | None = None, check: bool = True, rule: str = "mean"
+) -> torch.Tensor:
+    """Fuse the class probabilities of V experts, on (..., V, N, C) tensors.
+
+    rule "mean": their average (the paper's V2 rule). "product": the normalised product
+    p ~ prod_v p_v, a softmax over the summed log-probabilities: a true product of experts, as the
+    Gaussian rule is, so a view that is sure of a class is not diluted by one that cannot see it.
+    A masked view contributes nothing (factor 1 in the product, weight 0 in the mean).
+    """
+    if rule not in CATEGORICAL_RULES:
+        raise ValueError(f"unknown categorical fusion rule {rule!r}; known: {', '.join(CATEGORICAL_RULES)}")
+    if mask is not None and check:
+        check_view_mask(mask)
+    if rule == "product":
+        log_probs = torch.log(probs)
+        if mask is not None:
+            log_probs = log_probs.masked_fill(~mask[..., None, None], 0.0)
+        return torch.softmax(log_probs.sum(dim=-3), dim=-1)
     if mask is None:
         return probs.mean(dim=-3)
-    if check:
-        check_view_mask(mask)
     weights = mask.to(probs.dtype)[..., None, None]
     return (probs * weights).sum(dim=-3) / weights.sum(dim=-3).clamp(min=1.0)

@@ -73,8 +73,8 @@ class CategoricalLatent:
     which the KL and the averaging fusion rely on.
     """
 
-    def __init__(self, stoch: int, classes: int, unimix: float):
-        self.stoch, self.classes, self.unimix = stoch, classes, unimix
+    def __init__(self, stoch: int, classes: int, unimix: float, fusion_rule: str = "mean"):
+        self.stoch, self.classes, self.unimix, self.fusion_rule = stoch, classes, unimix, fusion_rule
         self.raw_dim = stoch * classes
         self.flat_dim = stoch * classes
 
@@ -86,7 +86,7 @@ class CategoricalLatent:
         return (probs,)
 
     def fuse(self, stats: Stats, mask: torch.Tensor | None, check: bool = False) -> Stats:
-        return (fuse_categorical_experts(stats[0], mask, check=check),)
+        return (fuse_categorical_experts(stats[0], mask, check=check, rule=self.fusion_rule),)
 
     def sample(self, stats: Stats) -> torch.Tensor:
         probs = stats[0]
@@ -133,7 +133,7 @@ def make_latent(config: WorldModelConfig) -> GaussianLatent | CategoricalLatent:
     if config.latent == "gaussian":
         return GaussianLatent(config.stoch, config.min_std)
     if config.latent == "categorical":
-        return CategoricalLatent(config.stoch, config.classes, config.unimix)
+        return CategoricalLatent(config.stoch, config.classes, config.unimix, config.categorical_fusion)
     raise ValueError(f"unknown latent {config.latent!r}")
 
 

@@ -19,7 +19,7 @@ from torch import nn
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.models.config import WorldModelConfig, resolved_free_nats
 from mvd_pipeline.models.encoder import MLP, ConvDecoder, ConvEncoder, images_to_float, random_shift
-from mvd_pipeline.models.fusion import check_view_mask
+from mvd_pipeline.models.fusion import CATEGORICAL_RULES, check_view_mask
 from mvd_pipeline.models.objectives import ContrastiveHead, image_log_loss
 from mvd_pipeline.models.rssm import RSSM
 
@@ -32,12 +32,15 @@ class WorldModel(nn.Module):
     def __init__(self, config: WorldModelConfig, num_views: int, action_dim: int, image_size: int = 64):
         super().__init__()
         c = self.config = config
-        if c.objective not in OBJECTIVES:
-            raise ValueError(f"unknown objective {c.objective!r}; known: {', '.join(OBJECTIVES)}")
-        if c.view_fusion not in FUSIONS:
-            raise ValueError(f"unknown view_fusion {c.view_fusion!r}; known: {', '.join(FUSIONS)}")
-        if c.nce_anchor not in NCE_ANCHORS:
-            raise ValueError(f"unknown nce_anchor {c.nce_anchor!r}; known: {', '.join(NCE_ANCHORS)}")
+        # Recipe values (--set reaches them): a UserError names the known ones.
+        for key, value, known in (
+            ("objective", c.objective, OBJECTIVES),
+            ("view_fusion", c.view_fusion, FUSIONS),
+            ("nce_anchor", c.nce_anchor, NCE_ANCHORS),
+            ("categorical_fusion", c.categorical_fusion, CATEGORICAL_RULES),
+        ):
+            if value not in known:
+                raise UserError(f"unknown world_model.{key} {value!r}; known: {', '.join(known)}")
         self.num_views, self.action_dim, self.image_size = num_views, action_dim, image_size
         self.stacked = c.view_fusion == "stack"
         self.experts = 1 if self.stacked else num_views

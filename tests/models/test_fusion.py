@@ -90,3 +90,44 @@ def test_categorical_straight_through_gradients_are_non_zero():
     assert ((sample.detach() - sample.detach().round()).abs() < 1e-6).all()
     (sample * torch.randn(3, 20)).sum().backward()
     assert logits.grad.abs().sum() > 0
+
+
+def test_categorical_product_is_the_normalised_product_and_masks():
+    g = torch.Generator().manual_seed(2)
+    probs = torch.softmax(torch.randn(5, 3, 8, 4, generator=g), -1)
+    fused = fuse_categorical_experts(probs, rule="product")
+    product = probs.prod(1)
+    torch.testing.assert_close(fused, product / product.sum(-1, keepdim=True))
+    mask = torch.tensor([[True, False, True]] * 5)
+    masked = fuse_categorical_experts(probs, mask, rule="product")
+    pair = probs[:, 0] * probs[:, 2]
+    torch.testing.assert_close(masked, pair / pair.sum(-1, keepdim=True))
+    # one camera alone is that camera's own posterior, under either rule
+    alone = torch.tensor([[False, True, False]] * 5)
+    for rule in ("mean", "product"):
+        torch.testing.assert_close(fuse_categorical_experts(probs, alone, rule=rule), probs[:, 1])
+
+
+def test_categorical_product_keeps_what_one_view_alone_sees():
+    # View 0 is sure of class 2; view 1 cannot see the thing (uniform): the product keeps view 0's
+    # belief, the paper's mean halves it.
+    sure = torch.tensor([0.01, 0.01, 0.97, 0.01])
+    probs = torch.stack([sure, torch.full((4,), 0.25)])[None, :, None]  # (1, V=2, N=1, C=4)
+    torch.testing.assert_close(fuse_categorical_experts(probs, rule="product")[0, 0], sure)
+    assert fuse_categorical_experts(probs, rule="mean")[0, 0, 2] < 0.62
+
+
+def test_unknown_categorical_fusion_rule_is_named():
+    with pytest.raises(ValueError, match="product"):
+        fuse_categorical_experts(torch.full((1, 2, 3, 4), 0.25), rule="geometric")
+
+
+def test_unknown_fusion_rule_in_a_recipe_is_a_user_error():
+    from helpers_models import tiny_config
+
+    from mvd_pipeline.models import build_agent
+
+    config = tiny_config()
+    config.world_model.categorical_fusion = "geometric"
+    with pytest.raises(UserError, match="categorical_fusion 'geometric'; known: mean, product"):
+        build_agent("mvdreamingv2", 2, 2, 16, config)
