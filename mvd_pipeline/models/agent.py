@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 
 import torch
 from torch import nn
@@ -29,6 +30,19 @@ from mvd_pipeline.models.fusion import check_view_mask
 from mvd_pipeline.models.world_model import WorldModel
 
 State = dict[str, torch.Tensor]  # {"deter": (B, deter), "stoch": (B, stoch)}
+
+
+@functools.cache
+def native_bf16(device_type: str) -> bool:
+    """Whether `device_type` computes bf16 in hardware: CUDA with bf16, a CPU with AMX-BF16 or
+    AVX512-BF16. Elsewhere bf16 is emulated: measured on an AVX-512 CPU without either, a learn_small
+    update takes 2.08 s under bf16 autocast against 1.10 s in fp32."""
+    if device_type == "cuda":
+        return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+    if device_type == "cpu":
+        capabilities = torch.cpu.get_capabilities() if hasattr(torch.cpu, "get_capabilities") else {}
+        return bool(capabilities.get("amx_bf16") or capabilities.get("avx512_bf16"))
+    return False
 
 
 class Agent(nn.Module):
@@ -58,8 +72,13 @@ class Agent(nn.Module):
     def device(self) -> torch.device:
         return next(self.parameters()).device
 
+    @property
+    def bf16(self) -> bool:
+        """agent.bf16 asks for bf16 autocast; it is used only where the device computes bf16 natively."""
+        return self.config.bf16 and native_bf16(self.device.type)
+
     def autocast(self):
-        if not self.config.bf16:
+        if not self.bf16:
             return contextlib.nullcontext()
         return torch.autocast(self.device.type, dtype=torch.bfloat16)
 

@@ -29,6 +29,13 @@ def resolve_device(name: str) -> torch.device:
     return torch.device(name)
 
 
+def precision_note(agent) -> str:
+    """What the start line says when agent.bf16 is asked for on a device that would only emulate it."""
+    if agent.config.bf16 and not agent.bf16:
+        return f"; agent.bf16 asked for, but this {agent.device.type} has no native bf16, so fp32 (faster here)"
+    return ""
+
+
 def checkpoint_due(minutes: float, since: float) -> bool:
     """True when `minutes` > 0 of wall-clock have passed since `since` (a time.perf_counter())."""
     return minutes > 0 and time.perf_counter() - since >= 60 * minutes

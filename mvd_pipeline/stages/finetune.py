@@ -49,6 +49,7 @@ from mvd_pipeline.stages.common import (
     check_finite,
     checkpoint_due,
     dataset_spec_for_env,
+    precision_note,
     progress_info,
     resolve_device,
 )
@@ -251,7 +252,7 @@ def _finetune(
         next_checkpoint = (counters["env_steps"] // ft.checkpoint_every + 1) * ft.checkpoint_every
         console.print(
             f"finetune {agent.method} on {task} (views {','.join(views)}) from env step "
-            f"{counters['env_steps']}; episodes appended to {dataset}; run {out}"
+            f"{counters['env_steps']}; episodes appended to {dataset}; run {out}" + precision_note(agent)
         )
         start = time.perf_counter()
         metrics: dict[str, float] = {}

@@ -35,7 +35,13 @@ from mvd_pipeline.runs.checkpoint import (
 from mvd_pipeline.runs.diagnostics import held_out_metrics, reconstruction_figure
 from mvd_pipeline.runs.metrics_log import MetricsLog
 from mvd_pipeline.runs.probe import PretrainProbe
-from mvd_pipeline.stages.common import check_finite, checkpoint_due, progress_info, resolve_device
+from mvd_pipeline.stages.common import (
+    check_finite,
+    checkpoint_due,
+    precision_note,
+    progress_info,
+    resolve_device,
+)
 
 
 @dataclass
@@ -240,6 +246,7 @@ def _pretrain(
             f"pretrain {recipe.method} on {path} ({cache.num_episodes} episodes, views "
             f"{','.join(cache.views)}; {len(held_out)} held out) -> {out}, device {device}"
             + (f", {dist.world} processes" if dist.world > 1 else "")
+            + precision_note(agent)
         )
     try:
         with StepProgress(

@@ -143,11 +143,28 @@ def test_behavior_step_trains_only_actor_and_critic():
     assert any((a != b).any() for a, b in zip(actor_before, agent.behavior.actor.parameters()))
 
 
-def test_bf16_update_runs_on_cpu():
+def test_bf16_update_runs_on_cpu(monkeypatch):
+    import mvd_pipeline.models.agent as agent_module
+
+    monkeypatch.setattr(agent_module, "native_bf16", lambda device_type: True)  # as on an AMX CPU
     torch.manual_seed(0)
     agent = build_agent("mvdreamingv2", 2, 2, 16, tiny_config(bf16=True))
+    with agent.autocast():
+        assert (torch.ones(2, 2) @ torch.ones(2, 2)).dtype == torch.bfloat16
     metrics = Learner(agent).update(random_batch(v=2, mask=True))
     assert all(math.isfinite(v) for v in metrics.values())
+
+
+def test_bf16_is_fp32_where_the_device_would_emulate_it(monkeypatch):
+    import mvd_pipeline.models.agent as agent_module
+    from mvd_pipeline.stages.common import precision_note
+
+    monkeypatch.setattr(agent_module, "native_bf16", lambda device_type: False)
+    agent = build_agent("mvdreamingv2", 2, 2, 16, tiny_config(bf16=True))
+    with agent.autocast():
+        assert (torch.ones(2, 2) @ torch.ones(2, 2)).dtype == torch.float32
+    assert "no native bf16, so fp32" in precision_note(agent)
+    assert precision_note(build_agent("mvdreamingv2", 2, 2, 16, tiny_config())) == ""
 
 
 def test_checkpoint_state_is_tensors_and_json():
