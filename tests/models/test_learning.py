@@ -96,3 +96,11 @@ def test_contrastive_methods_learn_with_standardized_nce_scores(method):
 def test_a_model_that_cannot_see_fails_the_check():
     score = train_and_score("mvdreamingv2", blank=True)
     assert score["reward_ratio"] > 0.5, score
+
+
+@pytest.mark.slow
+def test_product_fusion_learns_an_image_dependent_reward():
+    # world_model.categorical_fusion = product: the views' class probabilities multiplied, not averaged
+    score = train_and_score("mvdreamingv2", categorical_fusion="product")
+    assert score["reward_ratio"] < 0.15, score
+    assert score["retrieval"] > 3 * score["chance"], score
