@@ -1,4 +1,5 @@
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -8,6 +9,12 @@ import pytest
 # Tests never reach the Hub, and render headless.
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
+
+# A suite started in the background (`make test &`, nohup) inherits SIGINT ignored, and so would every
+# command it starts: the Ctrl-C tests would then test nothing. A handled signal is reset to the
+# default in a child at exec, so this gives the children a terminal's Ctrl-C.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 REPO = Path(__file__).resolve().parents[1]
 
