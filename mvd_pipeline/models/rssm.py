@@ -70,7 +70,7 @@ class CategoricalLatent:
     """`stoch` categorical variables with `classes` classes, straight-through one-hot samples.
 
     probs = (1 - unimix) softmax(logits) + unimix / classes keeps every log-probability finite,
-    which the KL and the averaging fusion rely on.
+    which the KL and both fusion rules (mean, product) rely on.
     """
 
     def __init__(self, stoch: int, classes: int, unimix: float, fusion_rule: str = "mean"):

@@ -277,7 +277,12 @@ def test_ctrl_c_writes_a_checkpoint_and_exits_130(pendulum, tmp_path):
         assert time.time() < deadline
         time.sleep(0.1)
     proc.send_signal(signal.SIGINT)
-    _, stderr = proc.communicate(timeout=120)
+    try:
+        _, stderr = proc.communicate(timeout=120)
+    finally:  # a run that ignored the signal must not train on after the test
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
     assert proc.returncode == 130, stderr
     logged = max(r["step"] for r in _rows(run, "train"))
     assert load_checkpoint(run).step >= logged >= 3  # written on the way out, not at a periodic step
