@@ -35,8 +35,7 @@ State = dict[str, torch.Tensor]  # {"deter": (B, deter), "stoch": (B, stoch)}
 @functools.cache
 def native_bf16(device_type: str) -> bool:
     """Whether `device_type` computes bf16 in hardware: CUDA with bf16, a CPU with AMX-BF16 or
-    AVX512-BF16. Elsewhere bf16 is emulated: measured on an AVX-512 CPU without either, a learn_small
-    update takes 2.08 s under bf16 autocast against 1.10 s in fp32."""
+    AVX512-BF16. Elsewhere bf16 is emulated and slower than fp32 (README, Recipes)."""
     if device_type == "cuda":
         return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
     if device_type == "cpu":
