@@ -434,7 +434,13 @@ def main() -> None:
                     f"{c.get('env_steps', 0):9d} {c.get('updates', 0):8d} {s['minutes']:7.1f}"
                 )
 
-    print("\nprobe R^2 of the true state (ridge on the filtered latent; fit on training episodes, scored on held-out)")
+    from mvd_pipeline.runs.probe import CV_FOLDS
+
+    print(
+        "\nprobe R^2 of the true state (ridge on the filtered latent; pretrain: fit on its training episodes, "
+        f"scored on its held-out ones; finetune: it trained on every episode, so each is scored by {CV_FOLDS}-fold "
+        "cross-validation)"
+    )
     for t in tasks:
         for m in methods:
             for stage in ("pretrain", "finetune"):

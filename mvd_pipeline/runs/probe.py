@@ -4,7 +4,8 @@ Datasets and evaluation episodes carry the simulator state (`observation.state`,
 which the agent never sees. The probe filters whole episodes with the world model (posterior modes,
 `sample=False`; is_first at the episode start, a_{t-1} shifted as the sequence sampler does), takes
 the features (h_t, z_t) of every step, and fits a ridge regression from features to each state
-dimension on some episodes, then scores it on *other* episodes:
+dimension on some episodes, then scores it on *other* episodes (or, where no episode is the run's
+own training data, by k-fold cross-validation over episodes, so that every episode is scored):
 
     R^2 of a group = 1 - SSE / SST,  summed over the group's dimensions and the scored steps,
     SST around the scored steps' own mean.
@@ -50,6 +51,10 @@ from mvd_pipeline.views import check_views
 RIDGE_C = tuple(10.0**k for k in range(-5, 4))  # alpha = c * (fit steps), searched
 INNER_FOLDS = 4  # the strength is picked by k-fold over the fit episodes
 MIN_EPISODES = 2
+# k of the cross-validations over episodes (`mvd eval`; `mvd probe` on episodes that are not the
+# run's own split). 40 reacher episodes show 40 targets, a tenth held out only 4: on one model
+# blind_left's to_target R^2 read 0.46 on 4 held-out episodes and 0.05 with all 40 scored.
+CV_FOLDS = 5
 Groups = list[tuple[str, int]]
 
 
@@ -437,7 +442,9 @@ def probe_subsets(
     groups: Groups,
     each_view: bool = True,
 ) -> list[dict]:
-    """Rows {"subset", "present", "r2": {group: R^2}, "mean", "ridge_c": {group: c}} for each view subset."""
+    """Rows {"subset", "present", "r2": {group: R^2}, "mean", "ridge_c": {group: c}} for each view subset.
+    Empty fit_eps: cross-validated over score_eps (`CV_FOLDS`-fold), each scored by a fit on the
+    others; ridge_c is then None (each fold picks its own)."""
     subsets = view_subsets(views, each_view)
     order = list(fit_eps) + list(score_eps)
 
@@ -456,10 +463,14 @@ def probe_subsets(
     n_fit = len(fit_eps)
     for name, present in subsets:
         f = feats[name]
-        r2, ridge = fit_and_score(
-            f[:n_fit], [states[e] for e in fit_eps], f[n_fit:], [states[e] for e in score_eps], groups
-        )
-        rows.append({"subset": name, "present": list(present), "r2": r2, "mean": mean_r2(r2), "ridge_c": ridge.c})
+        if n_fit:
+            r2, ridge = fit_and_score(
+                f[:n_fit], [states[e] for e in fit_eps], f[n_fit:], [states[e] for e in score_eps], groups
+            )
+            ridge_c = ridge.c
+        else:
+            r2, ridge_c = cross_validated_r2(f, [states[e] for e in score_eps], groups, folds=CV_FOLDS), None
+        rows.append({"subset": name, "present": list(present), "r2": r2, "mean": mean_r2(r2), "ridge_c": ridge_c})
     return rows
 
 
@@ -578,7 +589,8 @@ class ProbeReport:
 
 def choose_split(state: dict, path: Path, num_episodes: int) -> tuple[list[int], list[int], str]:
     """(fit episodes, score episodes, where the split comes from): the run's own split when it was
-    pretrained on this dataset (episodes added since are scored too), else a fresh seeded split."""
+    pretrained on this dataset (episodes added since are scored too). Else no fit episodes: every
+    episode is scored by cross-validation (`probe_subsets`), since none is held out from the run."""
     from mvd_pipeline.data.cache import split_episodes
 
     train_cfg = (state.get("recipe") or {}).get("train") or {}
@@ -603,7 +615,6 @@ def choose_split(state: dict, path: Path, num_episodes: int) -> tuple[list[int],
                 score,
                 (f"the run's own split (holdout {fraction:g}, seed {seed}): scored on episodes it never trained on"),
             )
-    fit, score = split_episodes(num_episodes, fraction if fraction > 0 else 0.25, seed)
     if not same:
         why = "the run was not trained on this dataset: every episode is new to it"
     elif state.get("kind") == "finetune":
@@ -615,7 +626,8 @@ def choose_split(state: dict, path: Path, num_episodes: int) -> tuple[list[int],
         )
     else:
         why = "the run held out no episodes of this dataset, so the scored ones are not unseen"
-    return fit, score, f"a seeded split (holdout {fraction if fraction > 0 else 0.25:g}, seed {seed}); {why}"
+    folds = min(num_episodes, CV_FOLDS)
+    return [], list(range(num_episodes)), f"{folds}-fold cross-validation over episodes; {why}"
 
 
 def _limit(fit: list[int], score: list[int], episodes: int | None) -> tuple[list[int], list[int]]:
@@ -690,6 +702,7 @@ def probe_run(
     rows = probe_subsets(agent, cache, views, fit, score, states, groups)
     seconds = time.perf_counter() - start
     steps = {"fit": int(sum(len(states[e]) for e in fit)), "score": int(sum(len(states[e]) for e in score))}
+    folds = 0 if fit else min(len(score), CV_FOLDS)  # 0: one fit on the fit episodes
     summary = {
         "run": str(run_dir),
         "checkpoint": str(checkpoint.path),
@@ -699,35 +712,37 @@ def probe_run(
         "dataset": str(path),
         "views": views,
         "groups": [{"name": g, "size": s} for g, s in groups],
-        "split": {"fit_episodes": fit, "score_episodes": score, "steps": steps, "source": source},
+        "split": {"fit_episodes": fit, "score_episodes": score, "folds": folds, "steps": steps, "source": source},
         "features": f"(h, z) filtered with posterior modes, {agent.world_model.feat_dim} floats per step",
         "ridge": {
             "standardised": "features and targets, on the fit steps",
             "alpha": "c * fit steps, c picked from "
             + ", ".join(f"{c:g}" for c in RIDGE_C)
-            + " per state group by 4-fold cross-validation over the fit episodes, then refit on all",
+            + f" per state group by {INNER_FOLDS}-fold cross-validation over the fit episodes, then refit on all",
         },
         "r2": "1 - SSE/SST per state group, summed over its dimensions and the scored steps",
         "subsets": rows,
         "seconds": round(seconds, 3),
     }
-    title = (
-        f"{description['method']} step {checkpoint.step} on {path.name}: linear probe of the state, "
-        f"{_count(len(score), 'held-out episode')}"
-    )
+    scored = _count(len(score), "held-out episode") if fit else f"{folds}-fold over {_count(len(score), 'episode')}"
+    title = f"{description['method']} step {checkpoint.step} on {path.name}: linear probe of the state, {scored}"
     write_plot(plot_path, rows, groups, title)
     write_json_atomic(json_path, _json_safe(summary))
-    header = (
-        f"linear probe of {path.name}'s state from {description['method']} (step {checkpoint.step}): ridge "
-        f"fit on {_count(len(fit), 'episode')} ({steps['fit']} steps), R^2 on "
+    how = (
+        f"ridge fit on {_count(len(fit), 'episode')} ({steps['fit']} steps), R^2 on "
         f"{_count(len(score), 'held-out episode')} ({steps['score']} steps)"
+        if fit
+        else f"R^2 of {_count(len(score), 'episode')} ({steps['score']} steps), {folds}-fold cross-validation "
+        "(each episode scored by a ridge fit on the others)"
     )
+    header = f"linear probe of {path.name}'s state from {description['method']} (step {checkpoint.step}): {how}"
     return ProbeReport(
         summary=summary, table=header + "\n" + format_table(rows, groups), json_path=json_path, plot_path=plot_path
     )
 
 
 __all__ = [
+    "CV_FOLDS",
     "MIN_EPISODES",
     "PretrainProbe",
     "ProbeReport",

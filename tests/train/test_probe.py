@@ -236,6 +236,37 @@ def test_mvd_probe_prints_the_table_and_writes_json_and_png(tiny, mvd, tmp_path)
     assert len(split["fit_episodes"]) + len(split["score_episodes"]) == 3 and (tmp_path / "p.png").is_file()
 
 
+def test_mvd_probe_scores_every_episode_of_a_dataset_new_to_the_run(tiny, mvd, tmp_path):
+    """No episode is held out from the run, so all are scored: each by a ridge fit on the others."""
+    from mvd_pipeline.data.cache import EpisodeCache
+    from mvd_pipeline.data.writer import read_info
+    from mvd_pipeline.runs.checkpoint import agent_from_checkpoint, load_checkpoint
+    from mvd_pipeline.runs.probe import dataset_state_groups, read_states
+    from mvd_pipeline.stages.collect import CollectConfig, collect
+
+    config = CollectConfig(
+        task="pendulum_dual", episodes=3, repo_id="t/new", root=tmp_path, seed=7, video=False, episode_steps=20
+    )
+    other = collect(config, show_progress=False).path
+    out = tmp_path / "new.json"
+    result = mvd("probe", str(tiny[1]), "--dataset", str(other), "--quiet", "--json", str(out))
+    assert result.returncode == 0, result.stderr
+    assert "3 episodes (60 steps), 3-fold cross-validation" in result.stdout
+    summary = json.loads(out.read_text())
+    split = summary["split"]
+    assert (split["fit_episodes"], split["score_episodes"], split["folds"]) == ([], [0, 1, 2], 3)
+    assert "every episode is new to it" in split["source"]
+
+    agent = agent_from_checkpoint(load_checkpoint(tiny[1]))
+    views = summary["views"]
+    cache = EpisodeCache.load_or_build(other, views=views, image_size=agent.image_size, progress=False)
+    episodes = [{k: cache.episode(e)[k] for k in ("images", "action")} for e in range(3)]
+    feats = episode_features(agent, episodes, views, view_subsets(views))["all"]
+    states = read_states(other, range(3))
+    expected = cross_validated_r2(feats, [states[e] for e in range(3)], dataset_state_groups(read_info(other)), 3)
+    assert summary["subsets"][0]["r2"] == pytest.approx(expected, abs=1e-6)
+
+
 def test_eval_json_carries_the_probe(tiny):
     from mvd_pipeline.stages.evaluate import evaluate
 
