@@ -626,8 +626,8 @@ def choose_split(state: dict, path: Path, num_episodes: int) -> tuple[list[int],
         )
     else:
         why = "the run held out no episodes of this dataset, so the scored ones are not unseen"
-    folds = min(num_episodes, CV_FOLDS)
-    return [], list(range(num_episodes)), f"{folds}-fold cross-validation over episodes; {why}"
+    # the fold count is probe_run's: --episodes may score fewer than num_episodes
+    return [], list(range(num_episodes)), f"cross-validation over episodes; {why}"
 
 
 def _limit(fit: list[int], score: list[int], episodes: int | None) -> tuple[list[int], list[int]]:

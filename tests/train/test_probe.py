@@ -266,6 +266,11 @@ def test_mvd_probe_scores_every_episode_of_a_dataset_new_to_the_run(tiny, mvd, t
     expected = cross_validated_r2(feats, [states[e] for e in range(3)], dataset_state_groups(read_info(other)), 3)
     assert summary["subsets"][0]["r2"] == pytest.approx(expected, abs=1e-6)
 
+    fewer = mvd("probe", str(tiny[1]), "--dataset", str(other), "--episodes", "2", "--quiet", "--json", str(out))
+    assert fewer.returncode == 0, fewer.stderr
+    assert "2 episodes (40 steps), 2-fold cross-validation" in fewer.stdout
+    assert json.loads(out.read_text())["split"]["folds"] == 2
+
 
 def test_eval_json_carries_the_probe(tiny):
     from mvd_pipeline.stages.evaluate import evaluate
