@@ -15,6 +15,7 @@ from mvd_pipeline import __version__
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.image_size import IMAGE_SIZE
 from mvd_pipeline.signals import interrupted_exit_code, stop_on_sigterm
+from mvd_pipeline.stages.policies import SEGMENT_STEPS
 
 app = typer.Typer(
     add_completion=False,
@@ -65,6 +66,13 @@ def collect(
             help="Gaussian action noise std added to the expert's or the trained actor's actions (clipped to [-1, 1])."
         ),
     ] = 0.0,
+    random_segments: Annotated[
+        float,
+        typer.Option(
+            help=f"Expert only: play this share of each episode's {SEGMENT_STEPS}-step segments with one "
+            "held random action, so the data holds misses and reaches beside hits (e.g. 0.5)."
+        ),
+    ] = 0.0,
     workers: Annotated[int, typer.Option(help="Collect in this many processes, then merge.")] = 1,
     seed: Annotated[int, typer.Option(help="Episode i is played with seed SEED + i.")] = 0,
     video: Annotated[bool, typer.Option("--video/--no-video", help="Store images as mp4 video or PNG.")] = True,
@@ -86,6 +94,7 @@ def collect(
         root=root,
         policy=policy,
         noise=noise,
+        random_segments=random_segments,
         workers=workers,
         seed=seed,
         video=video,
@@ -103,6 +112,7 @@ def collect(
                 "task": task,
                 "policy": policy,
                 "noise": noise,
+                "random_segments": random_segments,
                 "seed": seed,
                 "episodes_added": result.episodes_added,
                 "version": __version__,

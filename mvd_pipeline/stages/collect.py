@@ -45,6 +45,7 @@ class CollectConfig:
     root: Path = Path("datasets")
     policy: str = "random"  # random, expert, or a run/checkpoint folder
     noise: float = 0.0  # Gaussian action noise (std) on the expert's or trained actor's actions
+    random_segments: float = 0.0  # expert only: share of segments played with uniform actions
     workers: int = 1
     seed: int = 0
     video: bool = True
@@ -87,7 +88,7 @@ def _validate(cfg: CollectConfig) -> Path:
     if not isinstance(cfg.workers, int) or cfg.workers < 1:
         raise UserError(f"--workers must be at least 1, not {cfg.workers}")
     views = resolve_views(get_task_spec(cfg.task), cfg.views)
-    check_policy(cfg.policy, cfg.task, views, cfg.size, cfg.noise)
+    check_policy(cfg.policy, cfg.task, views, cfg.size, cfg.noise, cfg.random_segments)
     path = dataset_path(cfg.root, cfg.repo_id)
     if is_lerobot_dataset(path):
         check_metadata(path)  # before any simulator starts: a damaged dataset is one line, nothing changed
@@ -115,7 +116,7 @@ def _play_into(
     """
     env = _make_env(cfg)
     try:
-        policy = make_policy(cfg.policy, env, noise=cfg.noise)
+        policy = make_policy(cfg.policy, env, noise=cfg.noise, random_segments=cfg.random_segments)
         spec = dataset_spec_for_env(cfg.task, env, path, repo_id, cfg.video)
         with BackgroundDatasetWriter(spec) as writer:
             index = writer.next_episode_index if first_index is None else first_index

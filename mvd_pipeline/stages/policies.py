@@ -8,7 +8,8 @@ function of its seed) and maps the latest observation to an action in the env's 
 - `expert`: the task's scripted controller (`envs/experts.py`, reads the simulator's state);
 - a run or checkpoint folder: that trained agent's actor, sampling (as in finetuning).
 `noise` adds N(0, noise) to every action, clipped to the bounds, from a generator seeded by the
-episode seed.
+episode seed. `random_segments` (expert only) plays that share of each episode's SEGMENT_STEPS-step
+segments with one held random action instead, so the expert keeps leaving the goal and reaching it again.
 """
 
 from __future__ import annotations
@@ -78,13 +79,61 @@ class NoisyPolicy:
         return np.clip(action + self._rng.normal(0.0, self.sigma, action.shape), self.low, self.high).astype(np.float32)
 
 
+# About the steps a held torque takes to swing the reacher's finger off its target, and half the
+# steps the expert takes to come back: a 150-step episode holds several misses and reaches.
+SEGMENT_STEPS = 15
+
+
+class SegmentMixPolicy:
+    """policy, except that each SEGMENT_STEPS-step segment is, with probability `share`, one uniform
+    random action held for the whole segment. Held, it swings the arm away; uniform noise each step
+    only jitters it in place (measured on reacher: the finger often never left the target).
+
+    Why: in an expert-only episode nearly every frame is rewarded and in a random one almost none, so
+    a model can predict the reward from which episode (which target) it is looking at. Measured on
+    reacher_blind, it does: on new targets its reward head is right per episode or wrong per episode,
+    whatever the finger does. With misses and reaches inside each episode the reward depends on where
+    the finger is relative to the target."""
+
+    def __init__(self, policy: Policy, env: MultiViewEnv, share: float):
+        self.policy, self.random, self.share = policy, RandomPolicy(env), share
+        self._rng, self._step, self._held = np.random.default_rng(0), 0, None
+
+    def reset(self, seed: int) -> None:
+        self.policy.reset(seed)
+        self.random.reset(seed)
+        self._rng, self._step = np.random.default_rng([seed, 0x5E6]), 0
+
+    def act(self, observation: StepResult) -> np.ndarray:
+        if self._step % SEGMENT_STEPS == 0:
+            self._held = self.random.act(observation) if self._rng.random() < self.share else None
+        self._step += 1
+        action = self.policy.act(observation)  # every step, so a controller with a phase keeps its clock
+        return action if self._held is None else self._held
+
+
 POLICIES = {"random": RandomPolicy, "expert": ExpertPolicy}
 
 
-def check_policy(name: str, task: str, views: list[str] | tuple[str, ...], size: int, noise: float = 0.0):
-    """Refuse a bad --policy/--noise before anything is built or written. Returns the checkpoint, if any."""
+def check_policy(
+    name: str,
+    task: str,
+    views: list[str] | tuple[str, ...],
+    size: int,
+    noise: float = 0.0,
+    random_segments: float = 0.0,
+):
+    """Refuse a bad --policy/--noise/--random-segments before anything is built or written. Returns the
+    checkpoint, if any."""
     if not isinstance(noise, (int, float)) or not math.isfinite(noise) or noise < 0:
         raise UserError(f"--noise must be a standard deviation >= 0 (in action units, e.g. 0.3), not {noise}")
+    if not isinstance(random_segments, (int, float)) or not 0 <= random_segments < 1:
+        raise UserError(f"--random-segments must be a share in [0, 1) (e.g. 0.5), not {random_segments}")
+    if random_segments > 0 and name != "expert":
+        raise UserError(
+            "--random-segments applies to --policy expert only (a trained actor filters its own actions, "
+            "and random is random already); drop it or use --policy expert"
+        )
     if name == "random" and noise > 0:
         raise UserError(
             "--noise does not apply to the random policy (its actions are already uniform noise); "
@@ -123,8 +172,8 @@ def check_policy(name: str, task: str, views: list[str] | tuple[str, ...], size:
     return checkpoint
 
 
-def make_policy(name: str, env: MultiViewEnv, noise: float = 0.0) -> Policy:
-    checkpoint = check_policy(name, env.spec.name, env.views, env.size, noise)
+def make_policy(name: str, env: MultiViewEnv, noise: float = 0.0, random_segments: float = 0.0) -> Policy:
+    checkpoint = check_policy(name, env.spec.name, env.views, env.size, noise, random_segments)
     if checkpoint is not None:
         from mvd_pipeline.runs.checkpoint import agent_from_checkpoint
         from mvd_pipeline.stages.agent_policy import AgentPolicy
@@ -136,7 +185,8 @@ def make_policy(name: str, env: MultiViewEnv, noise: float = 0.0) -> Policy:
             AgentPolicy(agent, list(checkpoint.state["dataset"]["views"]), deterministic=False, exploration_noise=noise)
         )
     policy = POLICIES[name](env)
-    return NoisyPolicy(policy, env, noise) if noise > 0 else policy
+    policy = NoisyPolicy(policy, env, noise) if noise > 0 else policy
+    return SegmentMixPolicy(policy, env, random_segments) if random_segments > 0 else policy
 
 
 class SeededTorchPolicy:

@@ -87,6 +87,27 @@ def test_noise_is_reproducible_per_seed_and_clipped(reacher):
     assert np.all(np.abs(a) <= 1.0) and np.any(np.abs(a) == 1.0)  # clipped to the action bounds
 
 
+def test_random_segments_make_the_expert_leave_the_target_and_reach_it_again():
+    """Half the segments a held random action: within one episode the finger is on the target, off it,
+    and on it again, so the reward varies with the finger and not with the episode (reproducibly)."""
+    env = make_env("reacher_single", size=16, episode_steps=150)
+    try:
+        mixed = make_policy("expert", env, random_segments=0.5)
+        rewarded = []
+        for seed in SEEDS:
+            actions, rewards = _rollout(env, mixed, seed)
+            again, _ = _rollout(env, mixed, seed)
+            assert np.array_equal(actions, again)
+            on = rewards > 0
+            left = np.flatnonzero(on[:-1] & ~on[1:])  # steps where the finger leaves the target
+            assert left.size and on[left[0] + 1 :].any(), rewards  # ... and comes back later
+            rewarded.append(on.mean())
+        expert_only = np.mean([(_rollout(env, make_policy("expert", env), s)[1] > 0).mean() for s in SEEDS])
+        assert 0.15 < np.mean(rewarded) < expert_only - 0.15, (rewarded, expert_only)
+    finally:
+        env.close()
+
+
 @pytest.mark.slow
 def test_lift_expert_lifts_the_cube():
     proc = subprocess.run([sys.executable, str(LIFT_PROBE)], capture_output=True, text=True, timeout=300)
@@ -212,6 +233,8 @@ def test_the_sampling_actor_is_a_function_of_the_episode_seed(tiny_run):
         (["--policy", "expert", "--noise", "-0.1"], ["--noise", ">= 0"]),
         (["--policy", "random", "--noise", "0.3"], ["--noise", "random", "--policy expert"]),
         (["--policy", "{folder}"], ["not an mvd checkpoint"]),
+        (["--policy", "expert", "--random-segments", "1"], ["--random-segments", "[0, 1)"]),
+        (["--policy", "random", "--random-segments", "0.5"], ["--random-segments", "--policy expert"]),
     ],
 )
 def test_bad_policy_input_is_one_line_and_writes_nothing(tmp_path, mvd, args, needles):
