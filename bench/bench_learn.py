@@ -77,46 +77,18 @@ def run(cmd: list[str], log: Path) -> str:
 MVD = [sys.executable, "-m", "mvd_pipeline.cli"]
 
 
-def collect_mixed(task: str, dataset: Path, expert: int, random: int, noise: float, logs: Path) -> None:
+def collect_mixed(task: str, dataset: Path, args: argparse.Namespace, logs: Path) -> None:
     if (dataset / "meta" / "info.json").is_file():
         return
     root, repo = dataset.parents[1], f"{dataset.parent.name}/{dataset.name}"
-    run(
-        MVD
-        + [
-            "collect",
-            task,
-            "--policy",
-            "expert",
-            "--noise",
-            str(noise),
-            "--episodes",
-            str(expert),
-            "--root",
-            str(root),
-            "--repo-id",
-            repo,
-            "--quiet",
-        ],
-        logs / "collect.log",
-    )
-    run(
-        MVD
-        + [
-            "collect",
-            task,
-            "--policy",
-            "random",
-            "--episodes",
-            str(random),
-            "--root",
-            str(root),
-            "--repo-id",
-            repo,
-            "--quiet",
-        ],
-        logs / "collect.log",
-    )
+    common = ["--root", str(root), "--repo-id", repo, "--quiet"]
+    if args.collect_episode_steps:
+        common += ["--episode-steps", str(args.collect_episode_steps)]
+    expert = ["--policy", "expert", "--noise", str(args.noise), "--episodes", str(args.expert_episodes)]
+    if args.random_segments:
+        expert += ["--random-segments", str(args.random_segments)]
+    for policy in (expert, ["--policy", "random", "--episodes", str(args.random_episodes)]):
+        run(MVD + ["collect", task, *policy, *common], logs / "collect.log")
 
 
 def copy_dataset(source: Path, target: Path) -> None:
@@ -354,6 +326,12 @@ def main() -> None:
     # Measured (6 episodes each): pendulum's expert returns 877 / 838 / 801 / 34 at noise 0 / 0.3 / 0.5 / 1.0,
     # reacher's 988 / 986 / 984 / 966. At 1.0 the pendulum data holds almost no reward; 0.5 keeps it mixed.
     parser.add_argument("--noise", type=float, default=0.5, help="expert action noise of the dataset")
+    parser.add_argument(
+        "--random-segments", type=float, default=0.0, help="the expert episodes' share of held random segments"
+    )
+    parser.add_argument(
+        "--collect-episode-steps", type=int, default=None, help="the dataset's episode length [default: the task's]"
+    )
     parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes (seeds EVAL_SEED + i)")
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--out", type=Path, default=REPO / "bench" / "out" / "learn")
@@ -369,12 +347,7 @@ def main() -> None:
 
     with ThreadPoolExecutor(args.jobs) as pool:
         datasets = {t: out / t / "datasets" / "bench" / "mixed" for t in tasks}
-        jobs = {
-            t: pool.submit(
-                collect_mixed, t, datasets[t], args.expert_episodes, args.random_episodes, args.noise, out / t / "logs"
-            )
-            for t in tasks
-        }
+        jobs = {t: pool.submit(collect_mixed, t, datasets[t], args, out / t / "logs") for t in tasks}
         baseline_jobs = {
             (t, p): pool.submit(
                 lambda t=t, p=p: json.loads(
