@@ -45,7 +45,7 @@ class CollectConfig:
     root: Path = Path("datasets")
     policy: str = "random"  # random, expert, or a run/checkpoint folder
     noise: float = 0.0  # Gaussian action noise (std) on the expert's or trained actor's actions
-    random_segments: float = 0.0  # expert only: share of segments played with uniform actions
+    random_segments: float = 0.0  # expert only: share of segments played as one held random action
     workers: int = 1
     seed: int = 0
     video: bool = True
