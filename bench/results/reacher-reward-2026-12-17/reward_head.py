@@ -1,8 +1,8 @@
 """Does a run's reward head know where the finger is relative to the target, on episodes it never saw?
 
 usage: reward_head.py RUN [DATASET] [--per-episode]
-Filters every episode of DATASET (default: the common probe set) with posterior modes, as `mvd probe`
-does, predicts the reward at every step and compares it with the true reward, split by how far the
+Filters every episode of DATASET (default: the common probe set) with `mvd probe`'s
+`episode_features` (posterior modes), predicts the reward at every step and compares it with the true reward, split by how far the
 target lies from the arena's centre (where parking the finger pays), by finger-target distance, and
 by the policy that played each episode (from the dataset's provenance). The finger's position comes from
 the joint angles by the simulator's forward kinematics; the target's is finger + to_target.
@@ -46,22 +46,15 @@ def finger_xy(angles: np.ndarray) -> np.ndarray:
     return out
 
 
+episodes = [cache.episode(ep) for ep in range(n)]
+# the probe's filtering (posterior modes, a_{t-1}, is_first at the start), all cameras
+features = P.episode_features(agent, episodes, views, [("all", views)])["all"]
 rows = []  # episode, true reward, predicted, |target|, |finger|, finger-target distance, joint speed
-for ep in range(n):
-    d = cache.episode(ep)
-    images = torch.from_numpy(np.asarray(d["images"]))[None]
-    action = torch.from_numpy(np.asarray(d["action"], np.float32))[None]
-    previous = torch.zeros_like(action)
-    previous[:, 1:] = action[:, :-1]
-    reward = np.zeros(action.shape[1], np.float32)
+for ep, d in enumerate(episodes):
+    reward = np.zeros(len(d["reward"]), np.float32)
     reward[1:] = d["reward"][:-1]  # the model's r_t is the reward received on arriving at x_t
-    is_first = torch.zeros(1, action.shape[1], dtype=torch.bool)
-    is_first[:, 0] = True
     with torch.no_grad():
-        x = wm.encoder_input(images.reshape(-1, *images.shape[2:]), None)
-        embed = wm.encoder(x).float().reshape(1, action.shape[1], len(views), -1)
-        h, z, _, _ = wm.rssm.observe(embed, previous, is_first, None, sample=False)
-        predicted = wm.reward(wm.feat(h, z))[0].numpy()
+        predicted = wm.reward(torch.from_numpy(features[ep])).float().numpy()
     s = states[ep]
     finger = finger_xy(s[:, :2])
     target = finger + s[:, 2:4]
