@@ -58,6 +58,11 @@ CV_FOLDS = 5
 Groups = list[tuple[str, int]]
 
 
+def cv_folds(episodes: int, folds: int = CV_FOLDS) -> int:
+    """The k of a k-fold cross-validation over `episodes` episodes: never more folds than episodes."""
+    return min(episodes, folds)
+
+
 # ------------------------------------------------------------------------------------------------
 # View subsets and features
 
@@ -339,14 +344,14 @@ def fit_and_score(
 
 
 def cross_validated_r2(
-    xs: Sequence[np.ndarray], ys: Sequence[np.ndarray], groups: Groups, folds: int = 5
+    xs: Sequence[np.ndarray], ys: Sequence[np.ndarray], groups: Groups, folds: int = CV_FOLDS
 ) -> dict[str, float]:
-    """k-fold over episodes (k = min(episodes, folds); episode i in fold i mod k): every episode is
+    """k-fold over episodes (k = cv_folds(episodes, folds); episode i in fold i mod k): every episode is
     predicted by a probe fit on the others; R^2 over all the pooled predictions. Needs 2+ episodes."""
     if len(xs) < MIN_EPISODES:
         raise UserError(f"the probe needs at least {MIN_EPISODES} episodes, not {len(xs)}")
     ys, groups = probe_targets(ys, groups)
-    k = min(len(xs), folds)
+    k = cv_folds(len(xs), folds)
     preds = [None] * len(xs)
     for fold in range(k):
         fit = [i for i in range(len(xs)) if i % k != fold]
@@ -469,7 +474,7 @@ def probe_subsets(
             )
             ridge_c = ridge.c
         else:
-            r2, ridge_c = cross_validated_r2(f, [states[e] for e in score_eps], groups, folds=CV_FOLDS), None
+            r2, ridge_c = cross_validated_r2(f, [states[e] for e in score_eps], groups), None
         rows.append({"subset": name, "present": list(present), "r2": r2, "mean": mean_r2(r2), "ridge_c": ridge_c})
     return rows
 
@@ -702,7 +707,7 @@ def probe_run(
     rows = probe_subsets(agent, cache, views, fit, score, states, groups)
     seconds = time.perf_counter() - start
     steps = {"fit": int(sum(len(states[e]) for e in fit)), "score": int(sum(len(states[e]) for e in score))}
-    folds = 0 if fit else min(len(score), CV_FOLDS)  # 0: one fit on the fit episodes
+    folds = 0 if fit else cv_folds(len(score))  # 0: one fit on the fit episodes
     summary = {
         "run": str(run_dir),
         "checkpoint": str(checkpoint.path),
@@ -749,6 +754,7 @@ __all__ = [
     "Ridge",
     "choose_split",
     "cross_validated_r2",
+    "cv_folds",
     "dataset_state_groups",
     "episode_features",
     "fit_and_score",

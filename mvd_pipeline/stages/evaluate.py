@@ -175,7 +175,7 @@ def evaluate(
 def probe_state(task: str, data: list) -> tuple[dict[str, float | None] | None, str]:
     """R^2 per state group of a ridge probe from the policy's filtered (h, z) to the true state,
     cross-validated over the evaluation episodes (each predicted by a fit on the others)."""
-    from mvd_pipeline.runs.probe import CV_FOLDS, MIN_EPISODES, cross_validated_r2, mean_r2, task_state_groups
+    from mvd_pipeline.runs.probe import MIN_EPISODES, cross_validated_r2, cv_folds, mean_r2, task_state_groups
 
     if len(data) < MIN_EPISODES:
         return None, (
@@ -183,8 +183,8 @@ def probe_state(task: str, data: list) -> tuple[dict[str, float | None] | None, 
             f"score on others), not {len(data)}"
         )
     groups = task_state_groups(task, data[0][1].shape[1])
-    folds = min(len(data), CV_FOLDS)
-    r2 = cross_validated_r2([f for f, _ in data], [s for _, s in data], groups, folds=folds)
+    folds = cv_folds(len(data))
+    r2 = cross_validated_r2([f for f, _ in data], [s for _, s in data], groups)
     r2["mean"] = mean_r2(r2)
     note = (
         f"ridge from the policy's filtered (h, z) to the state, {folds}-fold cross-validation over "
