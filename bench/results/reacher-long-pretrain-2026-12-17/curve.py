@@ -1,7 +1,7 @@
-"""The long pretrain's curve: 10-seed return, probe-set R^2 and train NCE per checkpoint, and the finetune.
+"""The long pretrain's curve: 10-seed return, probe-set R^2 and train NCE per checkpoint, and the finetunes.
 
 usage: curve.py RESULTS_DIR   (holds eval-step-*.json, probe-step-*.json, pretrain_metrics.jsonl and
-finetune_eval.json)
+finetune*_eval.json)
 Prints the table and writes curve.png beside them. Random and expert returns on the same 10
 evaluation seeds are the bench's (`../reacher-fusion-rule-2026-12-16/`).
 """
@@ -37,20 +37,21 @@ ret.errorbar(steps, [r[1] for r in rows], yerr=[r[2] for r in rows], marker="o",
 ret.axhline(RANDOM, color="grey", ls=":", label=f"random {RANDOM:g}")
 ret.axhline(EXPERT / 2, color="green", ls="--", label=f"half expert {EXPERT / 2:.0f}")
 ret.axhline(RANDOM + 300, color="orange", ls="--", label="random + 300")
-finetuned = folder / "finetune_eval.json"
-if finetuned.exists():  # the finetune from the 4,000-update checkpoint, at its own update count
-    result = json.loads(finetuned.read_text())["results"][0]
+# the finetunes (6k env steps from the 4,000- and the 6,000-update checkpoint), at their own update counts
+finetunes = [json.loads(p.read_text())["results"][0] for p in sorted(folder.glob("finetune*_eval.json"))]
+if finetunes:
     ret.errorbar(
-        [result["step"]],
-        [result["mean"]],
-        yerr=[result["std"]],
+        [r["step"] for r in finetunes],
+        [r["mean"] for r in finetunes],
+        yerr=[r["std"] for r in finetunes],
         marker="*",
         ms=12,
         capsize=3,
         ls="none",
         label="+ finetune 6k env steps",
     )
-    print(f"finetune: {result['step']} updates, {result['mean']:.1f} +- {result['std']:.1f}")
+for r in finetunes:
+    print(f"finetune: {r['step']} updates, {r['mean']:.1f} +- {r['std']:.1f}")
 ret.set(title="return, 10 seeds (dots: pretrain only)", xlabel="updates")
 ret.legend(fontsize=7)
 for group in ("arm_angles", "to_target", "velocity"):
