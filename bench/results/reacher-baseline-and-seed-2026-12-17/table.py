@@ -23,11 +23,11 @@ rows = {
         here / f"dreamingv2-seed0_{s}.json" for s in ("pretrain_eval", "finetune_eval", "finetune_probe")
     ),
 }
-eval30 = {
-    "mvdreamingv2 seed 0": "eval30_mvdreamingv2-seed0.json",
-    "mvdreamingv2 seed 1": "eval30_mvdreamingv2-seed1.json",
-    "dreamingv2 seed 0": "eval30_dreamingv2-seed0.json",
-}
+
+
+def eval30(name):
+    """eval30.sh's file for a row: "mvdreamingv2 seed 1" -> eval30_mvdreamingv2-seed1.json."""
+    return here / f"eval30_{name.replace(' seed ', '-seed')}.json"
 
 
 def ret(path):
@@ -48,8 +48,8 @@ print(
 )
 print("|---|---|---|---|---|")
 for name, (pre, fine, prb) in rows.items():
-    print(f"| {name} | {ret(pre)} | {ret(fine)} | {ret(here / eval30[name])} | {probe(prb)} |")
-base = here / eval30["mvdreamingv2 seed 0"]
+    print(f"| {name} | {ret(pre)} | {ret(fine)} | {ret(eval30(name))} | {probe(prb)} |")
+base = eval30("mvdreamingv2 seed 0")
 if base.exists():
     b = json.loads(base.read_text())["baselines"]
     print(
