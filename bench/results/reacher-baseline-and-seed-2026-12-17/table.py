@@ -1,27 +1,29 @@
 """Print this folder's table: return over the bench's 10 seeds after pretraining and after finetuning,
 the 30-seed return where eval30.sh ran, and the finetuned probe (common probe set) per camera subset.
 
-usage: python table.py [FOLDER]   (FOLDER: this one; mvdreamingv2 seed 0 is read from ../reacher-long-pretrain-2026-12-17/)
+usage: python table.py   (mvdreamingv2 seed 0 is read from ../reacher-long-pretrain-2026-12-17/)
 """
 
 import json
-import sys
 from pathlib import Path
 
-here = Path(sys.argv[1] if len(sys.argv) > 1 else Path(__file__).parent)
+here = Path(__file__).parent
 long = here.parent / "reacher-long-pretrain-2026-12-17"
+
+
+def run_files(run):
+    """pipeline.sh's files here for a run, e.g. "dreamingv2-seed0": pretrain eval, finetune eval, finetune probe."""
+    return tuple(here / f"{run}_{s}.json" for s in ("pretrain_eval", "finetune_eval", "finetune_probe"))
+
+
 rows = {
     "mvdreamingv2 seed 0": (
         long / "eval-step-000004000.json",
         long / "finetune_eval.json",
         long / "finetune_probe.json",
     ),
-    "mvdreamingv2 seed 1": tuple(
-        here / f"mvdreamingv2-seed1_{s}.json" for s in ("pretrain_eval", "finetune_eval", "finetune_probe")
-    ),
-    "dreamingv2 seed 0": tuple(
-        here / f"dreamingv2-seed0_{s}.json" for s in ("pretrain_eval", "finetune_eval", "finetune_probe")
-    ),
+    "mvdreamingv2 seed 1": run_files("mvdreamingv2-seed1"),
+    "dreamingv2 seed 0": run_files("dreamingv2-seed0"),
 }
 
 
