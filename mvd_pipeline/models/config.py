@@ -53,6 +53,11 @@ class WorldModelConfig:
     # Reward heads, each from its own initialisation and trained on the same targets. They agree where
     # the data was and spread apart where it was not; behavior.reward_pessimism reads that spread.
     reward_heads: int = 1
+    # Reward overshooting (our option, off as in Dreamer): also predict r_{t+k} from the prior rolled
+    # k = 1..K steps open loop from the posterior at t with the executed actions, each term weighted as
+    # the one-step reward loss. The actor learns from such rollouts; on reacher the one-step model's
+    # open-loop rollouts of the expert's actions predicted 0.02-0.16 reward a step where it paid 2.
+    reward_overshooting: int = 0
     continue_head: bool = False  # predict 1 - is_terminal (DMC never terminates: off, as DreamerV2)
     continue_loss_scale: float = 1.0
 

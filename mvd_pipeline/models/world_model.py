@@ -115,6 +115,24 @@ class WorldModel(nn.Module):
         """The predicted reward: the mean of the reward heads."""
         return self.reward_ensemble(feat).mean(0)
 
+    def overshot_reward_loss(self, h, z, action, reward, is_first) -> torch.Tensor:
+        """Sum over k = 1..K of the reward loss at t + k, predicted from the prior rolled open loop from
+        the posterior at t with the executed actions (action[:, t] = a_{t-1}); windows that cross an
+        episode start are left out. h, z (B, T, ...) posterior states; the gradient reaches them."""
+        t = h.shape[1]
+        firsts = is_first.long().cumsum(1)
+        total = torch.zeros((), device=h.device)
+        h, z = h[:, :-1], z[:, :-1]
+        for k in range(1, min(self.config.reward_overshooting, t - 1) + 1):
+            b, n = h.shape[:2]
+            h, z = self.rssm.img_step(h.reshape(b * n, -1), z.reshape(b * n, -1), action[:, k:].reshape(b * n, -1))
+            h, z = h.reshape(b, n, -1), z.reshape(b, n, -1)
+            valid = (firsts[:, k:] == firsts[:, :-k]).float()  # no episode start in (t, t + k]
+            err = 0.5 * (self.reward_ensemble(self.feat(h, z)) - reward[:, k:]).square()  # (E, B, T - k)
+            total = total + (err * valid).sum() / (err.shape[0] * valid.sum()).clamp(min=1.0)
+            h, z = h[:, :-1], z[:, :-1]
+        return total
+
     # ----- training loss -----
 
     def loss(self, batch: dict, probe_decoder: bool | None = None):
@@ -161,6 +179,10 @@ class WorldModel(nn.Module):
             "post_entropy": latent.entropy(post).mean(),
             "prior_entropy": latent.entropy(prior).mean(),
         }
+        if c.reward_overshooting > 0:
+            overshot = self.overshot_reward_loss(h, z, action, reward, is_first)
+            metrics["reward_loss_overshoot"] = overshot
+            reward_loss = reward_loss + overshot
         loss = c.kl_scale * kl_loss + c.reward_loss_scale * reward_loss
         if self.continue_head is not None:
             target = (

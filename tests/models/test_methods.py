@@ -217,6 +217,43 @@ def test_continuation_head_weights_terminal_starts():
     assert math.isfinite(metrics["continue_loss"])
 
 
+def _overshooting_model(k: int):
+    config = tiny_config()
+    config = dataclasses.replace(config, world_model=dataclasses.replace(config.world_model, reward_overshooting=k))
+    return build_agent("mvdreamingv2", 2, 2, 16, config).world_model
+
+
+def test_reward_overshooting_leaves_out_windows_that_cross_an_episode_start():
+    wm = _overshooting_model(2)
+    batch = random_batch(t=6, v=2)
+    batch["is_first"][:, 3] = True  # a new episode at t = 3: its reward follows from no earlier state
+
+    def overshot(reward_at: int | None) -> float:
+        b = {**batch, "reward": batch["reward"].clone()}
+        if reward_at is not None:
+            b["reward"][:, reward_at] += 5.0
+        torch.manual_seed(3)
+        with torch.no_grad():
+            return float(wm.loss(b)[1]["reward_loss_overshoot"])
+
+    base = overshot(None)
+    assert overshot(3) == base  # reached from t = 1 or 2 only, across the start
+    assert overshot(0) == base  # no state before the first
+    assert overshot(4) != base  # reached from t = 3 (k = 1) within the episode
+
+
+def test_reward_overshooting_trains_the_prior_which_the_one_step_reward_loss_cannot():
+    torch.manual_seed(0)
+    wm = _overshooting_model(3)
+    loss, metrics, *_ = wm.loss(random_batch(t=6, v=2))
+    prior = list(wm.rssm.prior_net.parameters())
+    one_step = torch.autograd.grad(metrics["reward_loss"], prior, allow_unused=True)
+    assert all(g is None or g.abs().sum() == 0 for g in one_step)
+    overshot = torch.autograd.grad(metrics["reward_loss_overshoot"], prior)
+    assert sum(g.abs().sum() for g in overshot) > 0
+    assert "reward_loss_overshoot" not in _overshooting_model(0).loss(random_batch(t=6, v=2))[1]
+
+
 def test_view_dropout_mask_is_never_empty_and_respects_missing_cameras():
     config = tiny_config()
     config = dataclasses.replace(config, world_model=dataclasses.replace(config.world_model, view_dropout=0.9))
