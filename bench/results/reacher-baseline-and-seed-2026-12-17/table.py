@@ -24,6 +24,7 @@ rows = {
     ),
     "mvdreamingv2 seed 1": run_files("mvdreamingv2-seed1"),
     "dreamingv2 seed 0": run_files("dreamingv2-seed0"),
+    "dreamingv2 seed 1": run_files("dreamingv2-seed1"),
 }
 
 
