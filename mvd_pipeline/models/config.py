@@ -55,8 +55,9 @@ class WorldModelConfig:
     reward_heads: int = 1
     # Reward overshooting (our option, off as in Dreamer): also predict r_{t+k} from the prior rolled
     # k = 1..K steps open loop from the posterior at t with the executed actions, each term weighted as
-    # the one-step reward loss. The actor learns from such rollouts; on reacher the one-step model's
-    # open-loop rollouts of the expert's actions predicted 0.02-0.16 reward a step where it paid 2.
+    # the one-step reward loss. The actor learns from such rollouts; on reacher, rolled with the expert's
+    # actions, they predicted 0.01-0.16 reward a step on far targets while the real one rose to 2. One
+    # reacher run with K = 5 finetuned worse than without (README, *Does it learn?*).
     reward_overshooting: int = 0
     continue_head: bool = False  # predict 1 - is_terminal (DMC never terminates: off, as DreamerV2)
     continue_loss_scale: float = 1.0

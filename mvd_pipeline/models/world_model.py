@@ -53,6 +53,8 @@ class WorldModel(nn.Module):
         self.decoder = ConvDecoder(feat, 3 * num_views, c.cnn_depth, image_size, c.act, c.cnn_norm)
         if c.reward_heads < 1:
             raise UserError(f"world_model.reward_heads is {c.reward_heads}; it needs at least 1")
+        if c.reward_overshooting < 0:
+            raise UserError(f"world_model.reward_overshooting is {c.reward_overshooting}; use 0 (off) or K >= 1 steps")
         self.reward_head = MLP(feat, c.mlp_units, c.mlp_layers, 1, c.act, c.norm)
         # The other members of the reward ensemble; the first keeps its name, so one-head checkpoints load.
         self.extra_reward_heads = nn.ModuleList(

@@ -252,6 +252,8 @@ def test_reward_overshooting_trains_the_prior_which_the_one_step_reward_loss_can
     overshot = torch.autograd.grad(metrics["reward_loss_overshoot"], prior)
     assert sum(g.abs().sum() for g in overshot) > 0
     assert "reward_loss_overshoot" not in _overshooting_model(0).loss(random_batch(t=6, v=2))[1]
+    with pytest.raises(UserError, match="reward_overshooting"):
+        _overshooting_model(-1)
 
 
 def test_view_dropout_mask_is_never_empty_and_respects_missing_cameras():
