@@ -85,6 +85,12 @@ def multiview_info_nce(
     return (per_anchor * w).sum(-1) / denom, (correct * w).sum(-1) / denom
 
 
+def same_episode(is_first: torch.Tensor, k: int) -> torch.Tensor:
+    """is_first (B, T) -> (B, T - k) bool: whether step t + k lies in step t's episode (no start in (t, t + k])."""
+    firsts = is_first.long().cumsum(1)  # episode starts seen up to and including t
+    return firsts[:, k:] == firsts[:, :-k]
+
+
 def standardize_features(x: torch.Tensor, valid: torch.Tensor | None, dim: int, eps: float = 1e-8) -> torch.Tensor:
     """x scaled to zero mean, unit variance along `dim` over the entries that `valid` keeps."""
     x = x.float()
@@ -118,15 +124,13 @@ class ContrastiveHead(nn.Module):
         Returns anchors (K+1, B, T, P) where anchors[k, :, t] predicts step t from step t-k, and
         their validity (K+1, B, T)."""
         anchors, valid = [states], [torch.ones_like(is_first)]
-        firsts = is_first.long().cumsum(1)  # episode starts seen up to and including t
         pred = states
         for k in range(1, self.overshooting + 1):
             shifted = torch.cat([torch.zeros_like(pred[:, :1]), pred[:, :-1]], 1)  # value at t-1
             pred = self.dyn_state(shifted) + self.dyn_action(action)
             anchors.append(pred)
             # valid when t >= k and no episode starts in (t-k, t]
-            crossed = firsts[:, k:] - firsts[:, :-k]
-            ok = torch.cat([torch.zeros_like(is_first[:, :k]), crossed == 0], 1)
+            ok = torch.cat([torch.zeros_like(is_first[:, :k]), same_episode(is_first, k)], 1)
             valid.append(ok)
         return torch.stack(anchors), torch.stack(valid)
 

@@ -20,7 +20,7 @@ from mvd_pipeline.errors import UserError
 from mvd_pipeline.models.config import WorldModelConfig, resolved_free_nats
 from mvd_pipeline.models.encoder import MLP, ConvDecoder, ConvEncoder, images_to_float, random_shift
 from mvd_pipeline.models.fusion import CATEGORICAL_RULES, check_view_mask
-from mvd_pipeline.models.objectives import ContrastiveHead, image_log_loss
+from mvd_pipeline.models.objectives import ContrastiveHead, image_log_loss, same_episode
 from mvd_pipeline.models.rssm import RSSM
 
 OBJECTIVES = ("reconstruction", "contrastive", "multiview_contrastive")
@@ -122,14 +122,13 @@ class WorldModel(nn.Module):
         the posterior at t with the executed actions (action[:, t] = a_{t-1}); windows that cross an
         episode start are left out. h, z (B, T, ...) posterior states; the gradient reaches them."""
         t = h.shape[1]
-        firsts = is_first.long().cumsum(1)
         total = torch.zeros((), device=h.device)
         h, z = h[:, :-1], z[:, :-1]
         for k in range(1, min(self.config.reward_overshooting, t - 1) + 1):
             b, n = h.shape[:2]
             h, z = self.rssm.img_step(h.reshape(b * n, -1), z.reshape(b * n, -1), action[:, k:].reshape(b * n, -1))
             h, z = h.reshape(b, n, -1), z.reshape(b, n, -1)
-            valid = (firsts[:, k:] == firsts[:, :-k]).float()  # no episode start in (t, t + k]
+            valid = same_episode(is_first, k).float()
             err = 0.5 * (self.reward_ensemble(self.feat(h, z)) - reward[:, k:]).square()  # (E, B, T - k)
             total = total + (err * valid).sum() / (err.shape[0] * valid.sum()).clamp(min=1.0)
             h, z = h[:, :-1], z[:, :-1]

@@ -46,11 +46,15 @@ def play(agent, env, seed, steps, choose):
     return states, torch.stack(actions), np.array(rewards), target
 
 
+def open_loop_feat(agent, state, actions):
+    """The features (H, F) along the prior rolled from `state` with `actions` (H, A)."""
+    rolled = agent.imagine({"deter": state[0], "stoch": state[1]}, actions[None])
+    return agent.world_model.feat(rolled["deter"], rolled["stoch"])[0]
+
+
 def rewards_open_loop(agent, state, actions):
     """The reward head along the prior rolled from `state` with `actions` (H, A)."""
-    wm = agent.world_model
-    rolled = agent.imagine({"deter": state[0], "stoch": state[1]}, actions[None])
-    return wm.reward(wm.feat(rolled["deter"], rolled["stoch"]))[0].float()
+    return agent.world_model.reward(open_loop_feat(agent, state, actions)).float()
 
 
 def actor_plan(agent, state, horizon):
@@ -111,8 +115,7 @@ def plan(agent, env, expert, seeds):
     discounts = gamma ** torch.arange(horizon, dtype=torch.float32)
 
     def model_return(state, actions):
-        rolled = agent.imagine({"deter": state[0], "stoch": state[1]}, actions[None])
-        feat = wm.feat(rolled["deter"], rolled["stoch"])[0]
+        feat = open_loop_feat(agent, state, actions)
         reward, value = wm.reward(feat).float(), agent.behavior.critic(feat)[-1]
         return float(reward.sum()), float((discounts * reward).sum() + gamma**horizon * value)
 
