@@ -437,13 +437,13 @@ def probe(
 @app.command()
 @_one_line_errors
 def plot(
-    run: Annotated[Path, typer.Argument(help="A run folder with metrics.jsonl.")],
-    out: Annotated[Path | None, typer.Option(help="PNG path [default: RUN/curves.png].")] = None,
+    runs: Annotated[list[Path], typer.Argument(help="Run folders with metrics.jsonl; several are overlaid.")],
+    out: Annotated[Path | None, typer.Option(help="PNG path [default: RUN/curves.png for one run].")] = None,
 ):
-    """Draw a run's learning curves (losses, NCE accuracy, returns) from its metrics.jsonl."""
+    """Draw learning curves (losses, NCE and its accuracy, returns) from metrics.jsonl, one line per run."""
     from mvd_pipeline.runs.plots import plot_run
 
-    typer.echo(plot_run(run, out))
+    typer.echo(plot_run(runs, out))
 
 
 @app.command()

@@ -34,6 +34,7 @@ class WorldModelConfig:
     act: str = "elu"  # DreamerV2 uses ELU; "silu" is the DreamerV3 choice
     norm: bool = False  # LayerNorm in the RSSM's layers and the heads (DreamerV2: none; its GRU always has it)
     cnn_norm: bool = False  # channel LayerNorm in the conv stacks (DreamerV2: none; it costs two permutes)
+    embed_norm: bool = False  # LayerNorm on the flattened image embedding, before the posterior and the NCE
 
     # --- latent distributions ---
     min_std: float = 0.1  # Gaussian: softplus(std) + min_std, keeps precisions <= 1/min_std^2
@@ -76,6 +77,12 @@ class WorldModelConfig:
     # (batch norm without its affine part), so that frames which differ in a few pixels still give
     # scores that differ; see objectives.multiview_info_nce.
     nce_standardize: bool = False
+    # Steps of the same sequence at most this far from the anchor's are neither positive nor negative
+    # (0: every other step is a negative, as in Dreaming); objectives.neighbours says why.
+    nce_exclude_window: int = 0
+    # > 0: score by cosine similarity / this temperature (SimCLR, MoCo; CURL-like sharpness from the first
+    # update) instead of Dreaming's <P_s s, P_e e> / sqrt(contrastive_dim), whose scores start near 0
+    nce_temperature: float = 0.0
     nce_state: str = "sample"  # the scored state: "sample" (h, z) or "mean" (h, E[z]); see world_model.loss
     # PoE only: drop each view from the fusion with this probability per training sequence (at least
     # one is kept), while the NCE targets and the decoder still see every present view. Off in the
@@ -126,6 +133,9 @@ class AgentConfig:
     behavior: BehaviorConfig = field(default_factory=BehaviorConfig)
     bf16: bool = False  # torch.autocast(device_type, bfloat16) around the forward passes
     compile: bool = False  # torch.compile the encoder, decoder and the RSSM step functions
+    # Every layer's start: "glorot" (DreamerV2: Glorot-uniform weights, zero biases) or "torch" (PyTorch's
+    # defaults, which leave reacher's image embedding 96% constant at the start; models/init.py)
+    init: str = "glorot"
     device: str = "cpu"
 
 

@@ -54,7 +54,7 @@ class ConvEncoder(nn.Module):
     same code serves 64x64 and the tiny images of the tests; the output is a 4x4 map, flattened.
     """
 
-    def __init__(self, in_channels: int, depth: int, image_size: int, act: str, norm: bool):
+    def __init__(self, in_channels: int, depth: int, image_size: int, act: str, norm: bool, out_norm: bool = False):
         super().__init__()
         layers: list[nn.Module] = []
         ch = in_channels
@@ -67,11 +67,12 @@ class ConvEncoder(nn.Module):
             ch = out
         self.net = nn.Sequential(*layers)
         self.out_dim = ch * 16
+        self.out_norm = nn.LayerNorm(self.out_dim, eps=1e-3) if out_norm else nn.Identity()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         # channels-last activations: oneDNN's (and cuDNN's) fast path, ~1.5-3x on the CPU convs.
         # Weights stay in the default layout, so checkpoints see plain contiguous tensors.
-        return self.net(x.contiguous(memory_format=torch.channels_last)).flatten(1)
+        return self.out_norm(self.net(x.contiguous(memory_format=torch.channels_last)).flatten(1))
 
 
 class ChannelNorm(nn.LayerNorm):

@@ -27,6 +27,7 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 
@@ -37,6 +38,8 @@ def multiview_info_nce(
     anchor_valid: torch.Tensor | None = None,
     positive_mask: torch.Tensor | None = None,
     standardize: bool = False,
+    excluded: torch.Tensor | None = None,
+    temperature: float = 0.0,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Multi-positive InfoNCE over projected scores.
 
@@ -47,6 +50,8 @@ def multiview_info_nce(
     negative).
     standardize: each projected feature is scaled to zero mean and unit variance over the batch
     (anchors per k over the valid ones, targets over the present ones), as batch norm does.
+    excluded (N, N) bool: step j is no negative of step i where True (see `neighbours`).
+    temperature > 0: score by cosine similarity / temperature (SimCLR, MoCo) instead of <a, e> / sqrt(P).
     Returns (loss per k (K,), top-1 accuracy per k (K,)): accuracy counts an anchor correct when the
     best-scoring candidate among all N*V is one of its positives.
     """
@@ -57,10 +62,15 @@ def multiview_info_nce(
         targets = standardize_features(
             targets.reshape(1, n * v, p), None if target_mask is None else target_mask.reshape(1, n * v, 1), dim=1
         ).reshape(n, v, p)
-    scores = (anchors.reshape(k * n, p) @ targets.reshape(n * v, p).T).float() / math.sqrt(p)
+    if temperature > 0:
+        anchors, targets = F.normalize(anchors.float(), dim=-1), F.normalize(targets.float(), dim=-1)
+    scale = 1.0 / temperature if temperature > 0 else 1.0 / math.sqrt(p)
+    scores = (anchors.reshape(k * n, p) @ targets.reshape(n * v, p).T).float() * scale
     scores = scores.reshape(k, n, n, v)
-    eye = torch.eye(n, dtype=torch.bool, device=scores.device)[None, :, :, None]
-    negatives = scores.masked_fill(eye, float("-inf"))
+    eye = torch.eye(n, dtype=torch.bool, device=scores.device)
+    if excluded is not None:
+        eye = eye | excluded
+    negatives = scores.masked_fill(eye[None, :, :, None], float("-inf"))
     if target_mask is not None:
         negatives = negatives.masked_fill(~target_mask[None, None], float("-inf"))
     negative_lse = torch.logsumexp(negatives.flatten(2), dim=-1)  # (K, N)
@@ -91,6 +101,19 @@ def same_episode(is_first: torch.Tensor, k: int) -> torch.Tensor:
     return firsts[:, k:] == firsts[:, :-k]
 
 
+def neighbours(b: int, t: int, window: int, device=None) -> torch.Tensor | None:
+    """(B*T, B*T) bool: steps of the same sequence at most `window` apart, other than the step itself.
+    Adjacent frames of a sequence are near-duplicates (a reacher arm moves a pixel a step), so as
+    negatives they push apart states that should be alike. None when window is 0."""
+    if window <= 0:
+        return None
+    step = torch.arange(t, device=device)
+    near = (step[:, None] - step[None, :]).abs() <= window
+    near.fill_diagonal_(False)
+    same = torch.eye(b, dtype=torch.bool, device=device)
+    return (same[:, None, :, None] & near[None, :, None, :]).reshape(b * t, b * t)
+
+
 def standardize_features(x: torch.Tensor, valid: torch.Tensor | None, dim: int, eps: float = 1e-8) -> torch.Tensor:
     """x scaled to zero mean, unit variance along `dim` over the entries that `valid` keeps."""
     x = x.float()
@@ -105,15 +128,24 @@ class ContrastiveHead(nn.Module):
     """State and embedding projections plus the auxiliary linear dynamics for overshooting."""
 
     def __init__(
-        self, feat_dim: int, embed_dim: int, action_dim: int, dim: int, overshooting: int, standardize: bool = False
+        self,
+        feat_dim: int,
+        embed_dim: int,
+        action_dim: int,
+        dim: int,
+        overshooting: int,
+        standardize: bool = False,
+        exclude_window: int = 0,
+        temperature: float = 0.0,
     ):
         super().__init__()
-        self.standardize = standardize
+        self.standardize, self.exclude_window, self.temperature = standardize, exclude_window, temperature
         self.state_proj = nn.Linear(feat_dim, dim)
         self.embed_proj = nn.Linear(embed_dim, dim)
         self.overshooting = overshooting
         self.dyn_state = nn.Linear(dim, dim, bias=False)
         self.dyn_action = nn.Linear(action_dim, dim)
+        self.dyn_state.keep_init = self.dyn_action.keep_init = True  # models/init.py leaves them as set here
         with torch.no_grad():
             self.dyn_state.weight.copy_(torch.eye(dim))
             self.dyn_action.weight.zero_()
@@ -145,7 +177,14 @@ class ContrastiveHead(nn.Module):
         mask = None if target_mask is None else target_mask.reshape(b * t, v)
         valid = None if mask is None else mask.T  # an absent view has no state of its own
         loss, accuracy = multiview_info_nce(
-            anchors, targets, mask, valid, positive_mask=others, standardize=self.standardize
+            anchors,
+            targets,
+            mask,
+            valid,
+            positive_mask=others,
+            standardize=self.standardize,
+            excluded=neighbours(b, t, self.exclude_window, crop_embed.device),
+            temperature=self.temperature,
         )
         return loss.mean(), accuracy.mean()
 
@@ -163,6 +202,8 @@ class ContrastiveHead(nn.Module):
             None if target_mask is None else target_mask.reshape(b * t, v),
             None if kk == 1 else valid.reshape(kk, b * t),
             standardize=self.standardize,
+            excluded=neighbours(b, t, self.exclude_window, crop_embed.device),
+            temperature=self.temperature,
         )
 
 

@@ -46,7 +46,7 @@ class WorldModel(nn.Module):
         self.experts = 1 if self.stacked else num_views
         self.contrastive = c.objective != "reconstruction"
         in_ch = 3 * num_views if self.stacked else 3
-        self.encoder = ConvEncoder(in_ch, c.cnn_depth, image_size, c.act, c.cnn_norm)
+        self.encoder = ConvEncoder(in_ch, c.cnn_depth, image_size, c.act, c.cnn_norm, c.embed_norm)
         self.rssm = RSSM(c, self.encoder.out_dim, action_dim)
         feat = self.rssm.feat_dim
         self.feat_dim = feat
@@ -63,7 +63,14 @@ class WorldModel(nn.Module):
         self.continue_head = MLP(feat, c.mlp_units, c.mlp_layers, 1, c.act, c.norm) if c.continue_head else None
         self.contrastive_head = (
             ContrastiveHead(
-                feat, self.encoder.out_dim, action_dim, c.contrastive_dim, c.overshooting, c.nce_standardize
+                feat,
+                self.encoder.out_dim,
+                action_dim,
+                c.contrastive_dim,
+                c.overshooting,
+                c.nce_standardize,
+                c.nce_exclude_window,
+                c.nce_temperature,
             )
             if self.contrastive
             else None

@@ -32,6 +32,27 @@ def _filter(agent, images, action, is_first, view_mask):
 
 
 @torch.no_grad()
+def posterior_image_share(agent, batch: dict) -> float:
+    """How much the posterior reads the image rather than h_t: the spread over the batch's steps of the
+    posterior's image term W_e e_t against that of its h term W_h h_t (each the mean over units of the
+    standard deviation). Near 0 the anchor of the NCE carries almost nothing of x_t, and neither
+    objective nor probe can learn the state from the image. On reacher frames, freshly built at
+    learn_small: 0.045 with PyTorch's default init, 0.20 with Glorot, 2.7 with a normalised embedding."""
+    wm = agent.world_model
+    images = batch["images"].to(agent.device)
+    b, t = images.shape[:2]
+    with agent.autocast():
+        x = wm.encoder_input(images, None)
+        embed = wm.encoder(x).reshape(b, t, wm.experts, -1)
+        h, _, _, _ = wm.rssm.observe(
+            embed, batch["action"].to(agent.device).float(), batch["is_first"].to(agent.device).bool()
+        )
+        h_term = wm.rssm.post_h(h).float().flatten(0, 1)
+        image_term = wm.rssm.post_e(embed).float().flatten(0, 2)
+    return float(image_term.std(0).mean() / h_term.std(0).mean().clamp(min=1e-12))
+
+
+@torch.no_grad()
 def cross_view_retrieval(agent, batch: dict, source: int = 0, target: int = 1) -> float:
     wm = agent.world_model
     device = agent.device
@@ -51,6 +72,8 @@ def cross_view_retrieval(agent, batch: dict, source: int = 0, target: int = 1) -
             x = wm.encoder_input(images[:, :, target : target + 1], None)
             cand = wm.contrastive_head.embed_proj(wm.encoder(x)).float().reshape(b * t, -1)
             query = wm.contrastive_head.state_proj(feat_src).float().reshape(b * t, -1)
+            if wm.contrastive_head.temperature > 0:  # scored as training scores them: by cosine
+                cand = torch.nn.functional.normalize(cand, dim=-1)
     else:
         feat_dst, _ = _filter(agent, images, action, is_first, dst_mask)
         query = torch.nn.functional.normalize(feat_src.reshape(b * t, -1), dim=-1)
@@ -69,6 +92,7 @@ def held_out_metrics(agent, batch: dict) -> dict[str, float]:
     out = {k: float(v) for k, v in metrics.items()}
     out["reward_mse"] = float((predicted - reward).square().mean())
     out["reward_mae"] = float((predicted - reward).abs().mean())
+    out["posterior_image_share"] = posterior_image_share(agent, batch)
     if batch["images"].shape[2] >= 2:
         out["cross_view_retrieval"] = cross_view_retrieval(agent, batch)
         out["retrieval_chance"] = 1.0 / (batch["images"].shape[0] * batch["images"].shape[1])

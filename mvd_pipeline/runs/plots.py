@@ -11,6 +11,7 @@ from mvd_pipeline.runs.metrics_log import read_metrics
 # What a person looks at first, in this order, when present.
 CURVES = (
     ("train", "model_loss"),
+    ("train", "nce"),
     ("train", "nce_accuracy"),
     ("train", "image_loss"),
     ("train", "kl"),
@@ -24,32 +25,41 @@ CURVES = (
 )
 
 
-def plot_run(run_dir: Path, out: Path | None = None) -> Path:
+def plot_run(run_dirs: Path | list[Path], out: Path | None = None) -> Path:
+    """One panel per curve; with several runs, one line per run in every panel (an A/B at a glance)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = read_metrics(run_dir)
-    if not rows:
-        raise UserError(f"{run_dir} has no metrics.jsonl rows; pass a run folder written by mvd pretrain/finetune")
-    panels = []
-    for split, key in CURVES:
-        points = [(r["step"], r[key]) for r in rows if r.get("split") == split and isinstance(r.get(key), float)]
-        if points:
-            panels.append((f"{split}/{key}", points))
+    runs = [Path(run_dirs)] if isinstance(run_dirs, str | Path) else [Path(r) for r in run_dirs]
+    if len(runs) > 1 and out is None:
+        raise UserError("several runs are drawn into one figure: pass --out PNG")
+    curves: dict[str, list[tuple[str, list]]] = {}
+    for run in runs:
+        rows = read_metrics(run)
+        if not rows:
+            raise UserError(f"{run} has no metrics.jsonl rows; pass a run folder written by mvd pretrain/finetune")
+        for split, key in CURVES:
+            points = [(r["step"], r[key]) for r in rows if r.get("split") == split and isinstance(r.get(key), float)]
+            if points:
+                curves.setdefault(f"{split}/{key}", []).append((run.name, points))
+    panels = [(title, curves[title]) for title in (f"{s}/{k}" for s, k in CURVES) if title in curves]
     cols = 3
     nrows = max(1, -(-len(panels) // cols))
     fig, axes = plt.subplots(nrows, cols, figsize=(4 * cols, 2.6 * nrows), squeeze=False)
-    for ax, (title, points) in zip(axes.flat, panels):
-        xs, ys = zip(*points)
-        ax.plot(xs, ys, lw=1.2)
+    for ax, (title, lines) in zip(axes.flat, panels):
+        for name, points in lines:
+            xs, ys = zip(*points)
+            ax.plot(xs, ys, lw=1.2, label=name)
         ax.set_title(title, fontsize=9)
         ax.set_xlabel("step", fontsize=8)
         ax.tick_params(labelsize=7)
         ax.grid(alpha=0.3)
+        if len(runs) > 1:
+            ax.legend(fontsize=6)
     for ax in list(axes.flat)[len(panels) :]:
         ax.axis("off")
-    fig.suptitle(str(run_dir), fontsize=9)
+    fig.suptitle(str(runs[0]) if len(runs) == 1 else ", ".join(r.name for r in runs), fontsize=9)
     fig.tight_layout()
-    return save_figure_atomic(fig, Path(out) if out else Path(run_dir) / "curves.png")
+    return save_figure_atomic(fig, Path(out) if out else runs[0] / "curves.png")

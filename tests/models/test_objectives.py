@@ -2,7 +2,7 @@ import math
 
 import torch
 
-from mvd_pipeline.models.objectives import ContrastiveHead, image_log_loss, multiview_info_nce
+from mvd_pipeline.models.objectives import ContrastiveHead, image_log_loss, multiview_info_nce, neighbours
 
 
 def reference_nce(anchors, targets, mask=None):
@@ -195,3 +195,48 @@ def test_every_nce_anchor_trains(tmp_path):
         metrics = learner.update(random_batch(v=2))
         assert ("nce_per_view" in metrics) == (anchor != "fused")
         assert all(math.isfinite(v) for v in metrics.values())
+
+
+def test_neighbours_are_the_same_sequence_within_the_window():
+    near = neighbours(2, 5, 2)  # steps (b, t) flattened as b * 5 + t
+    assert near.shape == (10, 10) and not near.diagonal().any()
+    assert near[2].nonzero().flatten().tolist() == [0, 1, 3, 4]  # (0, 2): t = 0..4 but itself
+    assert near[5].nonzero().flatten().tolist() == [6, 7]  # (1, 0): only its own sequence, ahead
+    assert not near[:5, 5:].any() and not near[5:, :5].any()
+    assert neighbours(2, 5, 0) is None
+
+
+def test_excluded_neighbours_are_no_negatives_and_other_steps_still_are():
+    g = torch.Generator().manual_seed(7)
+    anchors, targets = torch.randn(1, 8, 6, generator=g), torch.randn(8, 2, 6, generator=g)
+    only_first = torch.zeros(1, 8, dtype=torch.bool)
+    only_first[0, 0] = True  # score anchor (0, 0) alone
+
+    def loss(t, window):
+        return multiview_info_nce(anchors, t, anchor_valid=only_first, excluded=neighbours(2, 4, window))[0].item()
+
+    def boosted(step):  # that step's embeddings made a hard negative of anchor 0
+        t = targets.clone()
+        t[step] += 10 * anchors[0, 0]
+        return t
+
+    base = loss(targets, 1)
+    assert loss(boosted(1), 1) == base  # step 1 is anchor 0's neighbour: no negative
+    assert loss(boosted(1), 0) > loss(targets, 0) + 5  # it is one without the window
+    assert loss(boosted(2), 1) > base + 5  # step 2 lies outside the window: still a negative
+    assert loss(boosted(4), 1) > base + 5  # another sequence's first step is never excluded
+
+
+def test_a_temperature_scores_by_cosine_so_the_scale_of_the_projections_does_not_matter():
+    g = torch.Generator().manual_seed(8)
+    anchors, targets = torch.randn(1, 12, 6, generator=g), torch.randn(12, 2, 6, generator=g)
+    cosine, _ = multiview_info_nce(anchors, targets, temperature=0.1)
+    scaled, _ = multiview_info_nce(10 * anchors, 3 * targets, temperature=0.1)
+    torch.testing.assert_close(cosine, scaled)
+    unit_a, unit_t = torch.nn.functional.normalize(anchors, dim=-1), torch.nn.functional.normalize(targets, dim=-1)
+    # the same as Dreaming's dot-product score of unit vectors, sharpened by 1 / temperature
+    by_dot, _ = multiview_info_nce(unit_a * (6**0.5 / 0.1) ** 0.5, unit_t * (6**0.5 / 0.1) ** 0.5)
+    torch.testing.assert_close(cosine, by_dot)
+    plain, _ = multiview_info_nce(anchors, targets)
+    plain_scaled, _ = multiview_info_nce(10 * anchors, 3 * targets)
+    assert abs(plain_scaled.item() - plain.item()) > 0.5  # without it, the scale does matter
