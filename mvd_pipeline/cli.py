@@ -416,6 +416,13 @@ def probe(
     root: Annotated[Path, typer.Option(help="Datasets root for Hub ids.")] = Path("datasets"),
     device: Annotated[str, typer.Option(help="cpu or cuda.")] = "cpu",
     quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
+    features: Annotated[
+        str,
+        typer.Option(
+            help="What is probed: state (the filtered latent), embedding (the encoder's output, no RSSM) "
+            "or pixels (the frames pooled to 16 x 16, no model)."
+        ),
+    ] = "state",
 ):
     """Linear probe of the true state from the model's filtered latent, all cameras and each alone."""
     from mvd_pipeline.runs.probe import probe_run
@@ -429,6 +436,7 @@ def probe(
         plot_out=plot_out,
         device=device,
         show_progress=not quiet,
+        features=features,
     )
     typer.echo(report.table)
     typer.echo(f"summary {report.json_path}\nfigure {report.plot_path}")

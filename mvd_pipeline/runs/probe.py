@@ -43,6 +43,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from mvd_pipeline.atomic import save_figure_atomic
 from mvd_pipeline.errors import UserError
@@ -51,6 +52,8 @@ from mvd_pipeline.views import check_views
 RIDGE_C = tuple(10.0**k for k in range(-5, 4))  # alpha = c * (fit steps), searched
 INNER_FOLDS = 4  # the strength is picked by k-fold over the fit episodes
 MIN_EPISODES = 2
+FEATURES = ("state", "embedding", "pixels")  # what is probed; see episode_features
+PIXEL_PROBE_SIZE = 16  # "pixels": frames average-pooled to this size (768 floats a camera)
 # k of the cross-validations over episodes (`mvd eval`; `mvd probe` on episodes that are not the
 # run's own split). 40 reacher episodes show 40 targets, a tenth held out only 4: on one model
 # blind_left's to_target R^2 read 0.46 on 4 held-out episodes and 0.05 with all 40 scored.
@@ -96,8 +99,13 @@ def episode_features(
     subsets: Sequence[tuple[str, Sequence[str]]],
     max_frames: int = 4096,
     chunk: int = 512,
+    kind: str = "state",
 ) -> dict[str, list[np.ndarray]]:
     """Filtered features (L, F) float32 of whole episodes, for each view subset.
+
+    kind (see FEATURES): "state", the filtered (h, z); "embedding", the present cameras' image
+    embeddings, no RSSM (projected into the NCE's score space where the method has one); "pixels", the
+    present cameras' frames average-pooled to 16 x 16, no model: what a linear readout of the images gets.
 
     episodes: dicts with "images" (L, V, 3, H, W) uint8 in `views` order and "action" (L, A) in
     LeRobot's row convention (the action taken at t); the model sees a_{t-1} (0 at the start).
@@ -106,6 +114,8 @@ def episode_features(
     subset's fusion mask (an all-True mask fuses exactly as no mask) over embeddings computed once;
     stacked rows carry their subset's images with the absent cameras black.
     """
+    if kind not in FEATURES:
+        raise UserError(f"unknown probe features {kind!r}; known: {', '.join(FEATURES)}")
     wm = agent.world_model
     device = agent.device
     out: dict[str, list[np.ndarray]] = {name: [] for name, _ in subsets}
@@ -140,6 +150,12 @@ def episode_features(
                 return torch.cat(parts).reshape(b, t, wm.experts, -1)
 
             s = len(subsets)
+            if kind == "pixels":
+                pooled = F.avg_pool2d(flat.float().flatten(0, 1) / 255.0, flat.shape[-1] // PIXEL_PROBE_SIZE)
+                pooled = pooled.reshape(b, t, v, -1)
+                for keep, (name, _) in zip(keeps, subsets):
+                    out[name].extend(pooled[i][:, keep].reshape(t, -1).numpy() for i in range(b))
+                continue
             if wm.stacked:  # the encoder sees the black images: one embedding per subset
                 embed = torch.cat([embed_of(None if bool(k.all()) else k) for k in keeps])
                 mask = None
@@ -150,6 +166,14 @@ def episode_features(
                     if all(bool(k.all()) for k in keeps)
                     else torch.cat([k.to(device).expand(b, t, v) for k in keeps])
                 )
+            if kind == "embedding":
+                with torch.no_grad(), agent.autocast():
+                    head = wm.contrastive_head
+                    embed = (embed if head is None else head.embed_proj(embed)).float().cpu().reshape(s, b, t, wm.experts, -1)
+                for j, (keep, (name, _)) in enumerate(zip(keeps, subsets)):
+                    e = embed[j] if wm.stacked else embed[j][:, :, keep]
+                    out[name].extend(e[i].reshape(t, -1).numpy() for i in range(b))
+                continue
             with agent.autocast():
                 h, z, _, _ = wm.rssm.observe(
                     embed, prev.repeat(s, 1, 1), is_first.repeat(s, 1), wm.expert_mask(mask), sample=False
@@ -446,6 +470,7 @@ def probe_subsets(
     states: dict[int, np.ndarray],
     groups: Groups,
     each_view: bool = True,
+    features: str = "state",
 ) -> list[dict]:
     """Rows {"subset", "present", "r2": {group: R^2}, "mean", "ridge_c": {group: c}} for each view subset.
     Empty fit_eps: cross-validated over score_eps (`CV_FOLDS`-fold), each scored by a fit on the
@@ -463,7 +488,7 @@ def probe_subsets(
                 )
             yield {"images": data["images"], "action": data["action"]}
 
-    feats = episode_features(agent, load(), views, subsets)
+    feats = episode_features(agent, load(), views, subsets, kind=features)
     rows = []
     n_fit = len(fit_eps)
     for name, present in subsets:
@@ -653,6 +678,7 @@ def probe_run(
     plot_out: Path | None = None,
     device: str = "cpu",
     show_progress: bool = True,
+    features: str = "state",
 ) -> ProbeReport:
     """`mvd probe`: every check first (one-line UserError, nothing written), then the probe, then the
     JSON and PNG (each written to a temp name and renamed)."""
@@ -663,6 +689,8 @@ def probe_run(
     from mvd_pipeline.data.writer import read_info
     from mvd_pipeline.runs.checkpoint import agent_from_checkpoint, load_checkpoint
 
+    if features not in FEATURES:
+        raise UserError(f"unknown --features {features!r}; known: {', '.join(FEATURES)}")
     if episodes is not None and episodes < MIN_EPISODES:
         raise UserError(f"--episodes must be at least {MIN_EPISODES} (fit on some, score on others), not {episodes}")
     checkpoint = load_checkpoint(run)
@@ -670,14 +698,14 @@ def probe_run(
     views = list(checkpoint.state["dataset"]["views"])
     path = open_dataset(dataset, root)
     info = read_info(path)
-    features = info["features"]
-    if STATE not in features:
+    columns = info["features"]
+    if STATE not in columns:
         raise UserError(
             f"{path} has no {STATE} feature, so there is no true state to probe; use a dataset "
             "recorded by `mvd collect`"
         )
-    check_views(views, views_of(features), path.name, "probe with a dataset of the model's task and cameras")
-    action_dim = int(np.prod(features["action"]["shape"])) if "action" in features else -1
+    check_views(views, views_of(columns), path.name, "probe with a dataset of the model's task and cameras")
+    action_dim = int(np.prod(columns["action"]["shape"])) if "action" in columns else -1
     if action_dim != description["action_dim"]:
         raise UserError(
             f"{path.name} has {action_dim}-dim actions, the model {description['action_dim']}; "
@@ -704,7 +732,7 @@ def probe_run(
     cache = EpisodeCache.load_or_build(path, views=views, image_size=description["image_size"], progress=show_progress)
     states = read_states(path, fit + score)
     start = time.perf_counter()
-    rows = probe_subsets(agent, cache, views, fit, score, states, groups)
+    rows = probe_subsets(agent, cache, views, fit, score, states, groups, features=features)
     seconds = time.perf_counter() - start
     steps = {"fit": int(sum(len(states[e]) for e in fit)), "score": int(sum(len(states[e]) for e in score))}
     folds = 0 if fit else cv_folds(len(score))  # 0: one fit on the fit episodes
@@ -718,7 +746,11 @@ def probe_run(
         "views": views,
         "groups": [{"name": g, "size": s} for g, s in groups],
         "split": {"fit_episodes": fit, "score_episodes": score, "folds": folds, "steps": steps, "source": source},
-        "features": f"(h, z) filtered with posterior modes, {agent.world_model.feat_dim} floats per step",
+        "features": {
+            "state": f"(h, z) filtered with posterior modes, {agent.world_model.feat_dim} floats per step",
+            "embedding": "the present cameras' image embeddings (in the NCE's score space where there is one), no RSSM",
+            "pixels": f"the present cameras' frames average-pooled to {PIXEL_PROBE_SIZE} x {PIXEL_PROBE_SIZE}, no model",
+        }[features],
         "ridge": {
             "standardised": "features and targets, on the fit steps",
             "alpha": "c * fit steps, c picked from "
@@ -740,7 +772,11 @@ def probe_run(
         else f"R^2 of {_count(len(score), 'episode')} ({steps['score']} steps), {folds}-fold cross-validation "
         "(each episode scored by a ridge fit on the others)"
     )
-    header = f"linear probe of {path.name}'s state from {description['method']} (step {checkpoint.step}): {how}"
+    source_of = {"state": "", "embedding": "'s image embeddings", "pixels": "'s cameras' pooled pixels (no model)"}
+    header = (
+        f"linear probe of {path.name}'s state from {description['method']}{source_of[features]} "
+        f"(step {checkpoint.step}): {how}"
+    )
     return ProbeReport(
         summary=summary, table=header + "\n" + format_table(rows, groups), json_path=json_path, plot_path=plot_path
     )
@@ -748,6 +784,7 @@ def probe_run(
 
 __all__ = [
     "CV_FOLDS",
+    "FEATURES",
     "MIN_EPISODES",
     "PretrainProbe",
     "ProbeReport",

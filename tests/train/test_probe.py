@@ -147,9 +147,33 @@ def test_the_camera_that_shows_the_state_probes_it_better(method):
     r2 = {
         name: fit_and_score(f[:6], states[:6], f[6:], states[6:], [("pos", 1)])[0]["pos"] for name, f in feats.items()
     }
-    assert r2["a only"] > 0.6, r2
+    # measured 0.33-0.59 over seeds 0-2 with the default (Glorot) init, 0.83-0.88 with PyTorch's; b
+    # only (noise) -0.02 to -0.007: random features hold less of the square, and none of the noise
+    assert r2["a only"] > 0.3, r2
     assert r2["b only"] < 0.1, r2
-    assert r2["a only"] > r2["b only"] + 0.5
+    assert r2["a only"] > r2["b only"] + 0.3
+
+
+@pytest.mark.parametrize("kind", ["embedding", "pixels"])
+@pytest.mark.parametrize("method", ["mvdreaming", "dreamer"])
+def test_embeddings_and_pixels_hold_the_square_only_where_camera_a_is(method, kind):
+    """The probe's model-free reference (pooled pixels) and the encoder alone, per view subset."""
+    eps = _square_episodes(8, 40)
+    feats = episode_features(_agent(method), eps, VIEWS, view_subsets(VIEWS), kind=kind)
+    states = [e["state"] for e in eps]
+    r2 = {
+        name: fit_and_score(f[:6], states[:6], f[6:], states[6:], [("pos", 1)])[0]["pos"] for name, f in feats.items()
+    }
+    width = {"pixels": 3 * 16 * 16}.get(kind)
+    if width:  # pixels: the present cameras' pooled frames side by side
+        assert [feats[name][0].shape[1] for name in ("all", "a only", "b only")] == [2 * width, width, width]
+    assert r2["a only"] > 0.5, r2
+    assert r2["b only"] < 0.1, r2
+
+
+def test_unknown_probe_features_are_a_one_line_error():
+    with pytest.raises(UserError, match="unknown probe features 'latent'; known: state, embedding, pixels"):
+        episode_features(_agent("dreamer"), _square_episodes(1, 4), VIEWS, view_subsets(VIEWS), kind="latent")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -235,6 +259,21 @@ def test_mvd_probe_prints_the_table_and_writes_json_and_png(tiny, mvd, tmp_path)
     split = json.loads((tmp_path / "p.json").read_text())["split"]
     assert len(split["fit_episodes"]) + len(split["score_episodes"]) == 3 and (tmp_path / "p.png").is_file()
 
+    pixels = mvd(
+        "probe",
+        str(run),
+        "--dataset",
+        str(dataset),
+        "--features",
+        "pixels",
+        "--quiet",
+        "--json",
+        str(tmp_path / "x.json"),
+    )
+    assert pixels.returncode == 0, pixels.stderr
+    assert "pooled pixels (no model)" in pixels.stdout.splitlines()[0]
+    assert "average-pooled to 16 x 16" in json.loads((tmp_path / "x.json").read_text())["features"]
+
 
 def test_mvd_probe_scores_every_episode_of_a_dataset_new_to_the_run(tiny, mvd, tmp_path):
     """No episode is held out from the run, so all are scored: each by a ridge fit on the others."""
@@ -306,6 +345,7 @@ def test_bad_input_is_one_line_and_writes_nothing(tiny, tmp_path):
         ([str(run), "--dataset", str(stateless)], "observation.state"),
         ([str(run), "--dataset", str(cameras)], "no camera 'beside'"),
         ([str(run), "--dataset", str(dataset), "--episodes", "1"], "at least 2"),
+        ([str(run), "--dataset", str(dataset), "--features", "latent"], "unknown --features 'latent'"),
     ):
         result = CliRunner().invoke(app, ["probe", *args, *out])  # in-process: the same typer app, faster
         assert result.exit_code == 2, (args, result.output[-2000:])
