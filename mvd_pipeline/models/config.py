@@ -134,7 +134,7 @@ class AgentConfig:
     bf16: bool = False  # torch.autocast(device_type, bfloat16) around the forward passes
     compile: bool = False  # torch.compile the encoder, decoder and the RSSM step functions
     # Every layer's start: "glorot" (DreamerV2: Glorot-uniform weights, zero biases) or "torch" (PyTorch's
-    # defaults, which leave reacher's image embedding 96% constant at the start; models/init.py)
+    # defaults, under which a fresh posterior reads h_t 20x more than the image; models/init.py)
     init: str = "glorot"
     device: str = "cpu"
 

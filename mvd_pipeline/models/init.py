@@ -4,9 +4,10 @@
 Glorot-uniform weights (variance 2 / (fan_in + fan_out)) and zero biases, output layers included.
 "torch": PyTorch's own defaults (kaiming-uniform with a = sqrt(5), i.e. variance 1 / (3 fan_in), and
 uniform biases). Measured on real reacher frames at learn_small (README, *Does it learn?*): with
-PyTorch's defaults each layer shrinks its input and the uniform biases add a constant, so the image
-embedding is about 96% constant over time and the NCE gradient reaching the posterior's image layer is
-1e-7 a parameter, below Adam's eps; Glorot with zero biases raises that gradient 55x.
+PyTorch's defaults each layer shrinks its input and the uniform biases add a constant, so the
+posterior's image term varies 0.045 times as much as its h term and the NCE gradient reaching its
+image layer is 6e-8 a parameter, below Adam's eps; Glorot with zero biases gives 0.20 and 20x the
+gradient.
 
 Layers that set their own start (the contrastive head's linear dynamics start at A = I, B = 0) mark
 themselves with `keep_init = True` and are left alone; LayerNorms keep (1, 0).
