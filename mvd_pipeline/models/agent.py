@@ -27,7 +27,7 @@ from mvd_pipeline.errors import UserError
 from mvd_pipeline.models.behavior import ActorCritic
 from mvd_pipeline.models.config import AgentConfig
 from mvd_pipeline.models.fusion import check_view_mask
-from mvd_pipeline.models.init import INITS, initialise
+from mvd_pipeline.models.init import initialise
 from mvd_pipeline.models.world_model import WorldModel
 
 State = dict[str, torch.Tensor]  # {"deter": (B, deter), "stoch": (B, stoch)}
@@ -57,8 +57,6 @@ class Agent(nn.Module):
             )
         self.world_model = WorldModel(config.world_model, num_views, action_dim, image_size)
         self.behavior = ActorCritic(self.world_model.feat_dim, action_dim, config.behavior)
-        if config.init not in INITS:
-            raise UserError(f"unknown agent.init {config.init!r}; known: {', '.join(INITS)}")
         initialise(self, config.init)
         self.behavior.target_critic.load_state_dict(self.behavior.critic.state_dict())  # it starts as the critic
 

@@ -17,16 +17,18 @@ from __future__ import annotations
 
 from torch import nn
 
+from mvd_pipeline.errors import UserError
+
 INITS = ("glorot", "torch")
 _LAYERS = (nn.Linear, nn.Conv2d, nn.ConvTranspose2d)
 
 
 def initialise(module: nn.Module, scheme: str) -> None:
     """Re-initialise every linear and convolution layer inside `module` by `scheme` (see INITS)."""
+    if scheme not in INITS:  # a recipe value (--set reaches it)
+        raise UserError(f"unknown agent.init {scheme!r}; known: {', '.join(INITS)}")
     if scheme == "torch":
         return  # the layers' constructors already did
-    if scheme != "glorot":
-        raise ValueError(f"unknown init {scheme!r}; known: {', '.join(INITS)}")
     for layer in module.modules():
         if isinstance(layer, _LAYERS) and not getattr(layer, "keep_init", False):
             nn.init.xavier_uniform_(layer.weight)
