@@ -28,6 +28,7 @@ from mvd_pipeline.models.behavior import ActorCritic
 from mvd_pipeline.models.config import AgentConfig
 from mvd_pipeline.models.fusion import check_view_mask
 from mvd_pipeline.models.init import initialise
+from mvd_pipeline.models.memory import keep_freed_memory
 from mvd_pipeline.models.world_model import WorldModel
 
 State = dict[str, torch.Tensor]  # {"deter": (B, deter), "stoch": (B, stoch)}
@@ -173,6 +174,8 @@ class Learner:
 
     def __init__(self, agent: Agent):
         self.agent = agent
+        if agent.device.type == "cpu":
+            keep_freed_memory()  # updates reuse their freed activations, not fresh pages (models/memory.py)
         cfg = agent.config
         wm, bh = cfg.world_model, cfg.behavior
         world_model = agent.world_model
@@ -196,6 +199,7 @@ class Learner:
         # Called with each optimiser's parameters between backward and clipping; data-parallel
         # training sets it to an all-reduce that averages the gradients over processes.
         self.gradient_sync = None
+        self.world_model_updates = 0  # this learner's own count (the picture decoder's schedule)
 
     def _sync(self, params) -> None:
         if self.gradient_sync is not None:
@@ -205,8 +209,10 @@ class Learner:
         agent, wm_cfg = self.agent, self.agent.config.world_model
         opt = self.optimizers["model"]
         opt.zero_grad(set_to_none=True)
+        draw = self.world_model_updates % max(1, wm_cfg.probe_decoder_every) == 0  # first update, then every n-th
+        self.world_model_updates += 1
         with agent.autocast():
-            loss, metrics, h, z = agent.world_model.loss(batch)
+            loss, metrics, h, z = agent.world_model.loss(batch, None if draw else False)
         if "decoder" in self.optimizers:
             self.optimizers["decoder"].zero_grad(set_to_none=True)
         loss.backward()  # one pass: the decoder's input is detached, so its gradient stays its own

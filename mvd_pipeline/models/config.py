@@ -92,6 +92,8 @@ class WorldModelConfig:
     # ... on this many sequences of each batch (0: all). It only draws pictures, so a few suffice:
     # at learn_small 4 of 16 sequences cut its share of an update by three quarters.
     probe_decoder_sequences: int = 4
+    # ... on every this-many-th update (1: every update). Its pictures need far fewer updates than the model.
+    probe_decoder_every: int = 1
 
     # --- optimiser ---
     lr: float = 3e-4
