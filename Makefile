@@ -72,10 +72,14 @@ bench: $(STAMP)
 	$(PY) bench/bench_collect.py
 	$(PY) bench/bench_sampler.py
 	$(PY) bench/bench_pretrain.py
+	$(PY) bench/profile_update.py --time-only
+	$(PY) bench/profile_update.py --time-only --size paper --method dreamerv2 --views 1
+	$(PY) bench/profile_update.py --time-only --size paper --method mvdreamingv2 --views 2
 	$(PY) bench/bench_update.py
 
-# Learning check (not a test, ~45 min on 2 cores): mvdreamingv2 and dreamingv2 on reacher_blind and
-# pendulum_dual, pretrain -> finetune and from scratch, beside random and expert on the same seeds.
+# Learning check (not a test): mvdreamingv2 and dreamingv2 on reacher_blind and pendulum_dual, pretrain
+# (1,500 updates) -> finetune (7k env steps) and from scratch (the same updates), beside random and expert
+# on the same seeds. Budgets in updates and env steps; the wall-clock and the CPU are printed beside them.
 bench-learn: $(STAMP)
 	$(PY) bench/bench_learn.py
 

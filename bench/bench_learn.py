@@ -1,15 +1,17 @@
-"""Learning check (a benchmark, not a test): do the agents learn, on 2 CPU cores, within about an hour?
+"""Learning check (a benchmark, not a test): do the agents learn, on 2 CPU cores, within fixed budgets?
 
 For each task (default reacher_blind and pendulum_dual):
   1. collect a mixed dataset: scripted-expert episodes with Gaussian action noise, plus random ones;
   2. per method (default mvdreamingv2 and the stacked baseline dreamingv2):
-       pretrain  `mvd pretrain` (world model + actor-critic in imagination) for --pretrain-minutes,
+       pretrain  `mvd pretrain` (world model + actor-critic in imagination) for --pretrain-updates,
                  then `mvd eval`;
-       finetune  `mvd finetune --from` the pretrained run for --finetune-minutes, then `mvd eval`;
-       scratch   `mvd finetune --from-scratch` for the same total wall-clock, then `mvd eval`;
+       finetune  `mvd finetune --from` the pretrained run for --finetune-env-steps, then `mvd eval`;
+       scratch   `mvd finetune --from-scratch` for as many updates as the two together, then `mvd eval`;
      and `mvd probe` (linear probe R^2 of the true state) of the pretrained and finetuned runs;
   3. random and expert returns on the same evaluation seeds as every agent.
-Prints one table (task x method x stage: return mean +- std, env steps, updates, minutes), the probe
+Budgets are updates and env steps, so the table is the same on every machine; the wall-clock, the
+seconds per update and the CPU's name are printed beside each row (time-to-return is a figure per
+machine). Prints one table (task x method x stage: return mean +- std, env steps, updates, minutes), the probe
 table and the diagnostics a Dreamer researcher looks at when an agent does not learn (held-out reward
 error against the reward variance, imagined against real reward per step of the same actor, actor
 entropy at the start and the end, KL), checks the goals, and saves curves.png and results.json.
@@ -17,7 +19,7 @@ entropy at the start and the end, KL), checks the goals, and saves curves.png an
 Runs go JOBS at a time (default 2), each process with one torch thread: on two cores two one-thread
 runs do 1.7x the work of one two-thread run (measured: 87-97 ms against 78 ms per small update).
 
-Usage: .venv/bin/python bench/bench_learn.py [--pretrain-minutes 15] [--finetune-minutes 9] [--set KEY=VALUE]
+Usage: .venv/bin/python bench/bench_learn.py [--pretrain-updates 1500] [--finetune-env-steps 7000] [--set KEY=VALUE]
        [--tasks reacher_blind,pendulum_dual] [--methods mvdreamingv2,dreamingv2] [--out bench/out/learn]
 """
 
@@ -34,6 +36,10 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "bench"))
+
+from profile_update import cpu_name  # noqa: E402
+
 BASELINE_SNIPPET = """
 import json, sys
 from mvd_pipeline.envs import make_env
@@ -150,6 +156,17 @@ def recipe_args(args) -> list[str]:
     return ["--recipe", args.recipe, "--quiet", "--device", "cpu", *sets]
 
 
+def train_every(args) -> int:
+    from mvd_pipeline.config import load_recipe
+
+    return load_recipe(args.recipe, args.set).finetune.train_every
+
+
+def scratch_env_steps(args) -> int:
+    """From scratch gets as many updates as pretrain + finetune: the pretrain updates as env steps."""
+    return args.finetune_env_steps + train_every(args) * args.pretrain_updates
+
+
 def lane_pretrain_finetune(task, method, args, dataset, out) -> dict:
     """pretrain -> eval -> finetune -> eval (+ probes), on a private copy of the mixed dataset."""
     logs = out / "logs"
@@ -169,8 +186,8 @@ def lane_pretrain_finetune(task, method, args, dataset, out) -> dict:
             "--out",
             str(pre),
             *common,
-            "--set",
-            f"train.max_minutes={args.pretrain_minutes}",
+            "--steps",
+            str(args.pretrain_updates),
         ],
         logs / "pretrain.log",
     )
@@ -190,8 +207,8 @@ def lane_pretrain_finetune(task, method, args, dataset, out) -> dict:
             "--out",
             str(ft),
             *common,
-            "--set",
-            f"finetune.max_minutes={args.finetune_minutes}",
+            "--env-steps",
+            str(args.finetune_env_steps),
         ],
         logs / "finetune.log",
     )
@@ -233,8 +250,8 @@ def lane_scratch(task, method, args, out) -> dict:
             "--out",
             str(out / "scratch"),
             *recipe_args(args),
-            "--set",
-            f"finetune.max_minutes={args.pretrain_minutes + args.finetune_minutes}",
+            "--env-steps",
+            str(scratch_env_steps(args)),
         ],
         logs / "scratch.log",
     )
@@ -272,7 +289,8 @@ def diagnostics(stage: dict, episode_steps: int) -> dict:
     return out
 
 
-def plot(results: dict, baselines: dict, path: Path) -> None:
+def plot(results: dict, baselines: dict, every: int, path: Path) -> None:
+    """Evaluation return against updates; finetune's env steps become updates at `every` steps each."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -284,23 +302,21 @@ def plot(results: dict, baselines: dict, path: Path) -> None:
         for method, stages in results[task].items():
             # pretrain -> finetune: the pretrained agent's evaluation, then finetune's evaluations
             pre, ft = stages["pretrain"], stages["finetune"]
-            t0 = min(r["time"] for r in ft["metrics"]) if ft["metrics"] else 0
-            xs = [pre["minutes"]] + [
-                pre["minutes"] + (r["time"] - t0) / 60 for r in ft["metrics"] if r["split"] == "eval" and "return" in r
-            ]
-            ys = [pre["eval"]["mean"]] + [r["return"] for r in ft["metrics"] if r["split"] == "eval" and "return" in r]
+            start = pre["counters"]["updates"]
+            evals = [r for r in ft["metrics"] if r["split"] == "eval" and "return" in r]
+            xs = [start] + [start + r["step"] // every for r in evals]  # finetune logs at env steps
+            ys = [pre["eval"]["mean"]] + [r["return"] for r in evals]
             ax.plot(xs, ys, "o-", label=f"{method} pretrain + finetune")
             sc = stages["scratch"]
-            s0 = min(r["time"] for r in sc["metrics"]) if sc["metrics"] else 0
             points = [
-                ((r["time"] - s0) / 60, r["return"]) for r in sc["metrics"] if r["split"] == "eval" and "return" in r
+                (r["step"] // every, r["return"]) for r in sc["metrics"] if r["split"] == "eval" and "return" in r
             ]
             if points:
                 ax.plot(*zip(*points), "s--", label=f"{method} from scratch")
         for name, style in (("random", ":"), ("expert", "-.")):
             ax.axhline(baselines[task][name]["mean"], color="grey", linestyle=style, label=name)
         ax.set_title(task)
-        ax.set_xlabel("wall-clock minutes (one CPU core per run)")
+        ax.set_xlabel("updates (world model + actor-critic)")
         ax.set_ylabel("evaluation return")
         ax.legend(fontsize=7)
     fig.tight_layout()
@@ -317,10 +333,10 @@ def main() -> None:
         "--set", action="append", default=[], metavar="KEY=VALUE", help="a recipe value for every run (repeatable)"
     )
     # Measured on pendulum_dual: finetuning from ~450-560 pretrain updates stays at 0; from ~1,350-1,500
-    # (15 min here) 7k env steps (9 min) return 437-530 on 10 seeds, 5k (6 min) returned 0. The offline
+    # 7k env steps return 437-530 on 10 seeds, 5k returned 0. The offline
     # model alone is exploited by its actor (it predicts reward the env never gives); online episodes fix it.
-    parser.add_argument("--pretrain-minutes", type=float, default=15.0)
-    parser.add_argument("--finetune-minutes", type=float, default=9.0)
+    parser.add_argument("--pretrain-updates", type=int, default=1500)
+    parser.add_argument("--finetune-env-steps", type=int, default=7000)
     parser.add_argument("--expert-episodes", type=int, default=15)
     parser.add_argument("--random-episodes", type=int, default=15)
     # Measured (6 episodes each): pendulum's expert returns 877 / 838 / 801 / 34 at noise 0 / 0.3 / 0.5 / 1.0,
@@ -340,8 +356,9 @@ def main() -> None:
     out = args.out.resolve()
     started = time.time()
     print(
-        f"learning check: {', '.join(methods)} on {', '.join(tasks)}; pretrain {args.pretrain_minutes:g} min + "
-        f"finetune {args.finetune_minutes:g} min, scratch the same total; {args.jobs} runs at a time; {out}",
+        f"learning check: {', '.join(methods)} on {', '.join(tasks)}; pretrain {args.pretrain_updates} updates + "
+        f"finetune {args.finetune_env_steps} env steps, scratch {scratch_env_steps(args)} env steps (the same "
+        f"updates); {args.jobs} runs at a time on {cpu_name()}; {out}",
         flush=True,
     )
 
@@ -393,7 +410,11 @@ def main() -> None:
         f"\nlearning check ({' '.join([args.recipe, *args.set])}; {args.episodes} evaluation episodes, the same seeds for every row; "
         f"{total:.1f} min in all)"
     )
-    print(f"{'task':14s} {'method':13s} {'stage':9s} {'return':>16s} {'env steps':>9s} {'updates':>8s} {'minutes':>7s}")
+    print(f"wall-clock on {cpu_name()}, {args.jobs} one-thread runs at a time")
+    print(
+        f"{'task':14s} {'method':13s} {'stage':9s} {'return':>16s} {'env steps':>9s} {'updates':>8s} "
+        f"{'minutes':>7s} {'s/update':>8s}"
+    )
     for t in tasks:
         for p in ("random", "expert"):
             b = baselines[t][p]
@@ -404,7 +425,8 @@ def main() -> None:
                 c = s["counters"]
                 print(
                     f"{t:14s} {m:13s} {stage:9s} {fmt(s['eval']['mean'], s['eval']['std'])} "
-                    f"{c.get('env_steps', 0):9d} {c.get('updates', 0):8d} {s['minutes']:7.1f}"
+                    f"{c.get('env_steps', 0):9d} {c.get('updates', 0):8d} {s['minutes']:7.1f} "
+                    f"{60 * s['minutes'] / max(1, c.get('updates', 0)):8.2f}"
                 )
 
     from mvd_pipeline.runs.probe import CV_FOLDS
@@ -459,7 +481,7 @@ def main() -> None:
                 f"{'not worse' if ours >= other else 'WORSE'}"
             )
 
-    plot(results, baselines, out / "curves.png")
+    plot(results, baselines, train_every(args), out / "curves.png")
     for t in tasks:
         for m in methods:
             for stage in results[t][m].values():

@@ -9,6 +9,7 @@ it was (130 for SIGINT, 143 for SIGTERM, the shell's 128 + signal number).
 
 from __future__ import annotations
 
+import os
 import signal
 import sys
 import threading
@@ -40,6 +41,21 @@ def leave_stops_to_parent() -> None:
     the whole process group is the parent's to handle, and the parent then drains this process."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+
+
+HELPER_NICENESS = 19
+
+
+def leave_cores_to_parent() -> None:
+    """For a helper process that runs beside the learner (the dataset writer, the actor): the lowest
+    CPU priority, so it runs on what the learner leaves idle. Measured on 2 cores: an actor at normal
+    priority beside a learn_small update made the update 2.3x slower; at niceness 19 the update kept
+    its time and the actor still made 49 steps a second. Without such a helper's output the parent
+    waits, and the helper then has the cores to itself."""
+    try:
+        os.nice(HELPER_NICENESS - os.nice(0))
+    except OSError:
+        pass
 
 
 def die_with_parent(signum: int) -> None:

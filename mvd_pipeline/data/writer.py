@@ -38,13 +38,14 @@ from mvd_pipeline.data.episodes import EpisodeRecord
 from mvd_pipeline.data.features import ACTION, DONE, REWARD, STATE, TRUNCATED, image_key, schema_mismatch, views_of
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.locks import hold_exclusive
-from mvd_pipeline.signals import die_with_parent, leave_stops_to_parent
+from mvd_pipeline.signals import die_with_parent, leave_cores_to_parent, leave_stops_to_parent
 
 # Files lerobot's writer rewrites in place; everything else it writes is a new file.
 _MUTABLE_META = ("meta/info.json", "meta/stats.json", "meta/tasks.parquet")
 # Episodes per session before a commit while the spool keeps filling (bounds replay work and
 # the number of small files: each session starts new data/video files).
 DEFAULT_COMMIT_EVERY = 25
+ENCODER_THREADS = 1  # one video-encoder thread: the writer runs beside the learner (signals.leave_cores_to_parent)
 
 
 @dataclass(frozen=True)
@@ -296,7 +297,7 @@ class DatasetWriter:
                     shutil.copyfile(self.path / rel, staging / rel.replace("/", "__"))
             (staging / "files.json").write_text(json.dumps(_files_under(self.path)))
             os.replace(staging, txn)  # from here on, a crash rolls this session back
-            self._dataset = LeRobotDataset.resume(self.spec.repo_id, root=self.path)
+            self._dataset = LeRobotDataset.resume(self.spec.repo_id, root=self.path, encoder_threads=ENCODER_THREADS)
         else:
             self._dataset = LeRobotDataset.create(
                 self.spec.repo_id,
@@ -305,6 +306,7 @@ class DatasetWriter:
                 root=sidecar(self.path, "new"),
                 robot_type=self.spec.robot_type,
                 use_videos=self.spec.use_videos,
+                encoder_threads=ENCODER_THREADS,
             )
 
     def _commit(self) -> None:
@@ -396,6 +398,7 @@ def _quiet_encoders() -> None:
 
 def _writer_main(spec: DatasetSpec, commit_every: int, inbox, outbox) -> None:
     die_with_parent(signal.SIGKILL)  # no orphan keeps writing
+    leave_cores_to_parent()  # video encoding waits for the cores the learner leaves idle
     _quiet_encoders()
     leave_stops_to_parent()  # Ctrl-C and SIGTERM are the parent's to handle: it drains us
     try:

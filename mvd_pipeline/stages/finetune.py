@@ -1,7 +1,7 @@
 """`mvd finetune`: online Dreamer-style training with fresh rollouts appended to the dataset.
 
 Loop (budgets in environment steps after action repeat, like the paper's curves):
-  act in the real environment with the current actor (sampling, optional noise) while filtering the
+  act in the real environment with the actor (sampling, optional noise) while filtering the
   fused posterior online -> every `train_every` env steps `updates_per_train` learner updates
   (world model, then actor-critic in imagination) on windows sampled from the dataset's cache ->
   every finished episode is spooled and appended to the LeRobot dataset by the background writer,
@@ -10,9 +10,10 @@ Loop (budgets in environment steps after action repeat, like the paper's curves)
   episode ends every `checkpoint_every` env steps, every `train.checkpoint_minutes` of wall-clock and on
   Ctrl-C or SIGTERM; `--resume` continues the env-step counter.
 
-Process layout: the environment and the learner share the main process and alternate (as
-DreamerV2's `train_every`); the dataset writer runs in its own process. On two cores the learner's
-torch kernels already use both, so a separate environment process would only contend with it.
+Process layout: the learner in the main process; the actor (the simulator and a copy of the agent)
+in its own, one training phase ahead, so the simulator steps while the learner updates
+(stages/actor.py); the dataset writer in a third. The two helpers run at the lowest CPU priority, on
+what the learner leaves idle. The prefill and the evaluation episodes play in the main process.
 """
 
 from __future__ import annotations
@@ -44,7 +45,7 @@ from mvd_pipeline.runs.checkpoint import (
     save_checkpoint,
 )
 from mvd_pipeline.runs.metrics_log import MetricsLog
-from mvd_pipeline.stages.agent_policy import AgentPolicy
+from mvd_pipeline.stages.actor import ActorProcess
 from mvd_pipeline.stages.common import (
     check_finite,
     checkpoint_due,
@@ -185,14 +186,10 @@ def _finetune(
     recipe = dataclasses.replace(recipe, method=agent.method, agent=agent.config)
     episode_steps = ft.episode_steps or None
     # The environment renders at the model's size and steps at its data's action repeat.
-    env = make_env(
-        task,
-        size=agent.image_size,
-        action_repeat=action_repeat,
-        views=views,
-        seed=train.seed,
-        episode_steps=episode_steps,
+    env_settings = dict(
+        size=agent.image_size, action_repeat=action_repeat, views=views, seed=train.seed, episode_steps=episode_steps
     )
+    env = make_env(task, **env_settings)  # the prefill's and the dataset spec's; the actor makes its own
     # Keep the storage kind (video or PNG images) of an existing dataset; new ones store video.
     stored = read_info(dataset)["features"] if is_lerobot_dataset(dataset) else {}
     video = not stored or any(stored.get(image_key(v), {}).get("dtype") == "video" for v in views)
@@ -235,7 +232,6 @@ def _finetune(
             recent_fraction=ft.online_fraction,
             recent_from=cache.num_episodes - counters["episodes"],  # the first episode this run collected
         )
-        policy = AgentPolicy(agent, views, deterministic=False, exploration_noise=ft.exploration_noise)
         extra = {
             "recipe": recipe.to_dict(),
             "kind": "finetune",
@@ -254,10 +250,22 @@ def _finetune(
             f"finetune {agent.method} on {task} (views {','.join(views)}) from env step "
             f"{counters['env_steps']}; episodes appended to {dataset}; run {out}" + precision_note(agent)
         )
-        start = time.perf_counter()
+        start, first_step = time.perf_counter(), counters["env_steps"]
+        # wall-clock seconds inside learner updates (sampling included) since the last episode's end
+        clock = {"updates": 0.0, "since": start}
         metrics: dict[str, float] = {}
         with (
             BackgroundDatasetWriter(spec) as writer,
+            ActorProcess(
+                task,
+                env_settings,
+                agent,
+                views,
+                ft.exploration_noise,
+                seed=train.seed,
+                first_episode=writer.next_episode_index,
+                env_steps=counters["env_steps"],
+            ) as actor,
             StepProgress(
                 f"finetune {agent.method}",
                 total=ft.env_steps,
@@ -266,21 +274,26 @@ def _finetune(
                 unit="env step",
             ) as bar,
         ):
-
-            def after_step() -> None:
-                nonlocal metrics, last
-                counters["env_steps"] += 1
-                if counters["env_steps"] % ft.train_every == 0:
+            # Training phases at every multiple of train_every env steps; the actor plays the next
+            # phase's steps while this one's updates run (stages/actor.py).
+            actor.allow((counters["env_steps"] // ft.train_every + 1) * ft.train_every)
+            while True:
+                message = actor.receive()
+                if message[0] == "steps":
+                    counters["env_steps"] = message[1]
+                    actor.allow(counters["env_steps"] + ft.train_every)
+                    began = time.perf_counter()
                     for _ in range(ft.updates_per_train):
                         metrics = learner.update(sampler.sample())
                         counters["updates"] += 1
                         check_finite(metrics, counters["updates"], last)
+                    clock["updates"] += time.perf_counter() - began
+                    actor.publish(agent)
                     if checkpoint_due(train.checkpoint_minutes, saved["at"]):
                         last = checkpoint()  # by wall-clock, mid-episode: a kill -9 loses at most this much
                     bar.update(counters["env_steps"], progress_info(metrics), updates=counters["updates"])
-
-            while counters["env_steps"] < ft.env_steps:
-                episode = play_episode(env, policy, seed=train.seed + writer.next_episode_index, after_step=after_step)
+                    continue
+                _, counters["env_steps"], episode = message
                 writer.submit(episode)
                 cache.append_episode(episode)
                 counters["episodes"] += 1
@@ -291,9 +304,13 @@ def _finetune(
                         "episode_return": episode.episode_return,
                         "episode_length": len(episode),
                         **metrics,
-                        "env_steps_per_s": counters["env_steps"] / (time.perf_counter() - start),
+                        "env_steps_per_s": (counters["env_steps"] - first_step) / (time.perf_counter() - start),
+                        # the share of the wall-clock since the last episode's end spent learning; the
+                        # rest is waiting for the actor, writing episodes and evaluating
+                        "update_share": clock["updates"] / (time.perf_counter() - clock["since"]),
                     },
                 )
+                clock.update(updates=0.0, since=time.perf_counter())
                 info = {"return": episode.episode_return, **progress_info(metrics)}
                 bar.update(counters["env_steps"], info, updates=counters["updates"])
                 out_of_time = ft.max_minutes > 0 and time.perf_counter() - start > 60 * ft.max_minutes
@@ -330,6 +347,7 @@ def _finetune(
                     console.print(
                         f"finetune: time limit of {ft.max_minutes:g} min reached at env step {counters['env_steps']}"
                     )
+                if done:
                     break
     except KeyboardInterrupt:
         interrupted = True  # finished episodes are in the dataset (the writer drained on the way out)
