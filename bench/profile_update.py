@@ -66,7 +66,7 @@ def main() -> None:
 
     import torch
 
-    from mvd_pipeline.runs.profiling import profile_update, time_updates
+    from mvd_pipeline.runs.profiling import matmul_rate, profile_update, time_updates, update_flops
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -78,6 +78,12 @@ def main() -> None:
     )
     best, median = time_updates(learner, batch, args.repeats)
     print(f"update: best {best:.3f} s, median {median:.3f} s over {args.repeats}")
+    flops, rate = update_flops(learner, batch), matmul_rate()
+    print(
+        f"work: {flops / 1e9:.1f} GFLOP of matrix products and convolutions an update; a 2048^3 matmul runs at "
+        f"{rate / 1e9:.0f} GFLOP/s here, so the floor is {flops / rate:.3f} s and the best update ran at "
+        f"{flops / best / 1e9:.0f} GFLOP/s ({flops / rate / best:.0%} of it)"
+    )
     if args.time_only:
         return
     result = profile_update(learner, batch, args.updates)

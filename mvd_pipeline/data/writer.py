@@ -45,7 +45,9 @@ _MUTABLE_META = ("meta/info.json", "meta/stats.json", "meta/tasks.parquet")
 # Episodes per session before a commit while the spool keeps filling (bounds replay work and
 # the number of small files: each session starts new data/video files).
 DEFAULT_COMMIT_EVERY = 25
-ENCODER_THREADS = 1  # one video-encoder thread: the writer runs beside the learner (signals.leave_cores_to_parent)
+# One video-encoder thread (the writer runs beside the learner: signals.leave_cores_to_parent), and frames
+# encoded as they are added rather than staged as PNG files and encoded at the episode's end.
+ENCODING = dict(encoder_threads=1, streaming_encoding=True)
 
 
 @dataclass(frozen=True)
@@ -297,7 +299,7 @@ class DatasetWriter:
                     shutil.copyfile(self.path / rel, staging / rel.replace("/", "__"))
             (staging / "files.json").write_text(json.dumps(_files_under(self.path)))
             os.replace(staging, txn)  # from here on, a crash rolls this session back
-            self._dataset = LeRobotDataset.resume(self.spec.repo_id, root=self.path, encoder_threads=ENCODER_THREADS)
+            self._dataset = LeRobotDataset.resume(self.spec.repo_id, root=self.path, **ENCODING)
         else:
             self._dataset = LeRobotDataset.create(
                 self.spec.repo_id,
@@ -306,7 +308,7 @@ class DatasetWriter:
                 root=sidecar(self.path, "new"),
                 robot_type=self.spec.robot_type,
                 use_videos=self.spec.use_videos,
-                encoder_threads=ENCODER_THREADS,
+                **ENCODING,
             )
 
     def _commit(self) -> None:

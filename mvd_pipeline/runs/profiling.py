@@ -9,7 +9,9 @@ node: the profiler tags both with the same autograd sequence number. What no pha
 "other": Python glue, the autograd engine's own bookkeeping and small ops between phases.
 
 torch.profiler itself slows many small ops, so the shares are what to read; `time_updates` gives the
-unprofiled seconds per update.
+unprofiled seconds per update. `update_flops` counts the matrix products and convolutions of one
+update (torch.utils.flop_counter, forward and backward) and `matmul_rate` the machine's large-matmul
+speed: their ratio is the fastest this update could run in fp32 on this CPU.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from dataclasses import dataclass
 
 import torch
 from torch.profiler import ProfilerActivity, profile, record_function
+from torch.utils.flop_counter import FlopCounterMode
 
 from mvd_pipeline.models import Learner
 from mvd_pipeline.models import behavior as behavior_module
@@ -183,3 +186,22 @@ def time_updates(learner: Learner, batch: dict, updates: int = 3) -> tuple[float
         times.append(time.perf_counter() - start)
     times.sort()
     return times[0], times[len(times) // 2]
+
+
+def update_flops(learner: Learner, batch: dict) -> float:
+    """Floating-point operations of the matrix products and convolutions of one update."""
+    with FlopCounterMode(display=False) as counter:
+        learner.update(batch)
+    return float(counter.get_total_flops())
+
+
+def matmul_rate(size: int = 2048, repeats: int = 5) -> float:
+    """FLOP/s of one large fp32 matrix product on this machine (the best of `repeats`)."""
+    a, b = torch.randn(size, size), torch.randn(size, size)
+    a @ b
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        a @ b
+        best = min(best, time.perf_counter() - start)
+    return 2 * size**3 / best
