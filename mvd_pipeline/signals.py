@@ -5,11 +5,15 @@ SIGTERM, then SIGKILL after a grace period. Every stage already turns Ctrl-C (Ke
 clean stop: the open episode is finished or dropped, a checkpoint is written, the dataset writer is
 drained. `stop_on_sigterm` makes SIGTERM take that same path; the exit status then says which signal
 it was (130 for SIGINT, 143 for SIGTERM, the shell's 128 + signal number).
+
+The helper processes (the dataset writer, finetune's actor) share the rest: how they leave stops and
+cores to their parent, die with it, and hand it their messages and errors.
 """
 
 from __future__ import annotations
 
 import os
+import queue
 import signal
 import sys
 import threading
@@ -70,3 +74,23 @@ def die_with_parent(signum: int) -> None:
         ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signum), 0, 0, 0)
     except (OSError, AttributeError):
         pass
+
+
+def receive_from_helper(
+    process, outbox, died: str, error: type[Exception] = RuntimeError, timeout: float | None = None
+):
+    """The next message a helper process put in `outbox`. Its ("error", text) raises `error(text)`; a
+    helper that died raises RuntimeError(`died`); with a `timeout`, None when nothing came in time."""
+    while True:
+        try:
+            message = outbox.get(timeout=1.0 if timeout is None else timeout)
+        except queue.Empty:
+            if not process.is_alive():
+                raise RuntimeError(died) from None
+            if timeout is not None:
+                return None
+            continue
+        if message[0] == "error":
+            process.join(timeout=10)
+            raise error(message[1])
+        return message

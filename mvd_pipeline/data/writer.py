@@ -38,7 +38,7 @@ from mvd_pipeline.data.episodes import EpisodeRecord
 from mvd_pipeline.data.features import ACTION, DONE, REWARD, STATE, TRUNCATED, image_key, schema_mismatch, views_of
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.locks import hold_exclusive
-from mvd_pipeline.signals import die_with_parent, leave_cores_to_parent, leave_stops_to_parent
+from mvd_pipeline.signals import die_with_parent, leave_cores_to_parent, leave_stops_to_parent, receive_from_helper
 
 # Files lerobot's writer rewrites in place; everything else it writes is a new file.
 _MUTABLE_META = ("meta/info.json", "meta/stats.json", "meta/tasks.parquet")
@@ -460,19 +460,8 @@ class BackgroundDatasetWriter:
         self._spool = spool_dir(spec.path)
 
     def _receive(self, timeout: float | None = None):
-        while True:
-            try:
-                message = self._outbox.get(timeout=1.0 if timeout is None else timeout)
-            except Exception:
-                if not self._process.is_alive():
-                    raise RuntimeError("the dataset writer process died; rerun to recover the dataset") from None
-                if timeout is not None:
-                    return None
-                continue
-            if message[0] == "error":
-                self._process.join(timeout=10)
-                raise UserError(message[1])
-            return message
+        died = "the dataset writer process died; rerun to recover the dataset"
+        return receive_from_helper(self._process, self._outbox, died, UserError, timeout)
 
     def poll(self) -> int:
         """Count acknowledgements that have arrived; returns episodes saved so far."""

@@ -92,7 +92,8 @@ class WorldModelConfig:
     # ... on this many sequences of each batch (0: all). It only draws pictures, so a few suffice:
     # at learn_small 4 of 16 sequences cut its share of an update by three quarters.
     probe_decoder_sequences: int = 4
-    # ... on every this-many-th update (1: every update). Its pictures need far fewer updates than the model.
+    # ... on the first and every this-many-th update (1: every one). At learn_small it is 5% of an update;
+    # 4 measured no faster beyond the CPU's drift (docs/speed.md), so every update draws.
     probe_decoder_every: int = 1
 
     # --- optimiser ---

@@ -20,7 +20,6 @@ nothing durable: on a stop the episode in progress is dropped, as in the serial 
 
 from __future__ import annotations
 
-import queue
 import signal
 import traceback
 
@@ -30,7 +29,7 @@ import torch.multiprocessing as mp
 from mvd_pipeline.data.episodes import EpisodeRecord
 from mvd_pipeline.envs import make_env
 from mvd_pipeline.models import agent_config_from_dict, build_agent
-from mvd_pipeline.signals import die_with_parent, leave_cores_to_parent, leave_stops_to_parent
+from mvd_pipeline.signals import die_with_parent, leave_cores_to_parent, leave_stops_to_parent, receive_from_helper
 from mvd_pipeline.stages.agent_policy import AgentPolicy
 from mvd_pipeline.stages.rollout import play_episode
 
@@ -148,17 +147,7 @@ class ActorProcess:
 
     def receive(self) -> tuple[str, int] | tuple[str, int, EpisodeRecord] | tuple[str]:
         """The actor's next message: ("steps", n), ("episode", n, record) or ("ready",)."""
-        while True:
-            try:
-                message = self._outbox.get(timeout=1.0)
-            except queue.Empty:
-                if not self._process.is_alive():
-                    raise RuntimeError("the actor process died; rerun with --resume to continue") from None
-                continue
-            if message[0] == "error":
-                self._process.join(timeout=10)
-                raise RuntimeError(message[1])
-            return message
+        return receive_from_helper(self._process, self._outbox, "the actor process died; rerun with --resume")
 
     def close(self) -> None:
         if self._process.is_alive():
