@@ -42,7 +42,7 @@ def _actor_main(task, env_settings, description, views, noise, seed, first_episo
     die_with_parent(signal.SIGKILL)
     leave_stops_to_parent()
     leave_cores_to_parent()
-    torch.set_num_threads(1)  # acting is one image pair a step: threads only add synchronisation
+    torch.set_num_threads(1)  # acting is one observation a step: more threads only add synchronisation
     try:
         env = make_env(task, **env_settings)
         config = agent_config_from_dict({**description["config"], "device": "cpu"})
