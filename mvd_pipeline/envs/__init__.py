@@ -20,7 +20,7 @@ from collections.abc import Sequence
 
 from mvd_pipeline.envs.base import MultiViewEnv, StepResult, TaskSpec
 from mvd_pipeline.errors import UserError
-from mvd_pipeline.image_size import IMAGE_SIZE
+from mvd_pipeline.image_size import IMAGE_SIZE, MIN_IMAGE_SIZE
 from mvd_pipeline.views import check_views
 
 __all__ = [
@@ -35,7 +35,6 @@ __all__ = [
     "resolve_views",
 ]
 
-MIN_SIZE = 16
 MAX_SIZE = 512
 
 _DMC_DT = 0.02  # reacher.xml and pendulum.xml: <option timestep="0.02">, one physics step per control
@@ -202,7 +201,7 @@ def make_env(
     reaches it returns truncated=True (default the task's own length).
     """
     spec = get_task_spec(task)
-    size = _check_int("size", size, MIN_SIZE, MAX_SIZE)
+    size = _check_int("size", size, MIN_IMAGE_SIZE, MAX_SIZE)
     action_repeat = spec.action_repeat if action_repeat is None else _check_int("action_repeat", action_repeat, 1)
     episode_steps = spec.episode_steps if episode_steps is None else _check_int("episode_steps", episode_steps, 1)
     seed = _check_int("seed", seed, 0, 2**32 - 1)

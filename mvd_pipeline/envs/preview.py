@@ -14,8 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
+from mvd_pipeline.image_size import IMAGE_SIZE
 
-def contact_sheet(task: str, *, views=None, size: int = 64, steps: int = 40, every: int = 10, seed: int = 0):
+
+def contact_sheet(task: str, *, views=None, size: int = IMAGE_SIZE, steps: int = 40, every: int = 10, seed: int = 0):
     """(rows = views, columns = steps 0, every, 2*every, ...) uint8 image of the task's frames."""
     from mvd_pipeline.envs import make_env
 
@@ -41,7 +43,7 @@ def main(argv=None) -> Path:
     p.add_argument("task")
     p.add_argument("--out", type=Path)
     p.add_argument("--views")
-    p.add_argument("--size", type=int, default=64)
+    p.add_argument("--size", type=int, default=IMAGE_SIZE)
     p.add_argument("--steps", type=int, default=40)
     p.add_argument("--every", type=int, default=10)
     p.add_argument("--scale", type=int, default=4)

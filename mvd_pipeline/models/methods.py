@@ -18,6 +18,7 @@ import dataclasses
 from dataclasses import dataclass
 
 from mvd_pipeline.errors import UserError
+from mvd_pipeline.image_size import IMAGE_SIZE
 from mvd_pipeline.models.agent import Agent
 from mvd_pipeline.models.config import AgentConfig
 
@@ -92,7 +93,7 @@ def method_config(method: str, config: AgentConfig | None = None) -> AgentConfig
 
 
 def build_agent(
-    method: str, num_views: int, action_dim: int, image_size: int = 64, config: AgentConfig | None = None
+    method: str, num_views: int, action_dim: int, image_size: int = IMAGE_SIZE, config: AgentConfig | None = None
 ) -> Agent:
     if num_views < 1:
         raise UserError(f"num_views must be >= 1, got {num_views}")

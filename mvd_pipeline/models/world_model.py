@@ -17,6 +17,7 @@ import torch
 from torch import nn
 
 from mvd_pipeline.errors import UserError
+from mvd_pipeline.image_size import IMAGE_SIZE
 from mvd_pipeline.models.config import WorldModelConfig, resolved_free_nats
 from mvd_pipeline.models.encoder import MLP, ConvDecoder, ConvEncoder, images_to_float, random_shift
 from mvd_pipeline.models.fusion import CATEGORICAL_RULES, check_view_mask
@@ -29,7 +30,7 @@ NCE_ANCHORS = ("fused", "per_view", "both")
 
 
 class WorldModel(nn.Module):
-    def __init__(self, config: WorldModelConfig, num_views: int, action_dim: int, image_size: int = 64):
+    def __init__(self, config: WorldModelConfig, num_views: int, action_dim: int, image_size: int = IMAGE_SIZE):
         super().__init__()
         c = self.config = config
         # Recipe values (--set reaches them): a UserError names the known ones.
