@@ -49,16 +49,21 @@ def camera_shape(features: dict, view: str, dataset_name: str) -> tuple[int, int
     return int(shape[0]), int(shape[1])
 
 
+def stored_image_size(features: dict, views: list[str] | None, dataset_name: str) -> int | None:
+    """The side of the chosen cameras' frames on disk when they are square and all alike, else None."""
+    shapes = {camera_shape(features, v, dataset_name) for v in views or views_of(features) if image_key(v) in features}
+    if len(shapes) == 1:
+        ((h, w),) = shapes
+        if h == w:
+            return int(h)
+    return None
+
+
 def dataset_image_size(dataset: Path, views: list[str] | None = None) -> int:
     """The size a model trains at on this dataset: its cameras' own (square, the same for every chosen
     view, and one the model's convolutions take), else the paper's 64 (frames are then resized)."""
-    features = read_info(dataset)["features"]
-    shapes = {camera_shape(features, v, dataset.name) for v in views or views_of(features) if image_key(v) in features}
-    if len(shapes) == 1:
-        ((h, w),) = shapes
-        if h == w and model_image_size(int(h)):
-            return int(h)
-    return IMAGE_SIZE
+    size = stored_image_size(read_info(dataset)["features"], views, dataset.name)
+    return size if size is not None and model_image_size(size) else IMAGE_SIZE
 
 
 # ------------------------------------------------------------------------------------------------

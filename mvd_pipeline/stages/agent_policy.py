@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from mvd_pipeline.data.decode import to_square
 from mvd_pipeline.envs.base import StepResult
 
 
@@ -53,7 +54,10 @@ class AgentPolicy:
         self._rng = np.random.default_rng([seed, 0xAC7])
 
     def act(self, observation: StepResult) -> np.ndarray:
-        images = torch.from_numpy(np.stack([observation.images[v] for v in self.views])).permute(0, 3, 1, 2)
+        size = self.agent.image_size  # frames of another size are resized as the dataset cache resizes them
+        frames = [observation.images[v] for v in self.views]
+        frames = [f if f.shape[:2] == (size, size) else to_square(f[None], size)[0] for f in frames]
+        images = torch.from_numpy(np.stack(frames)).permute(0, 3, 1, 2)
         self.state = self.agent.observe(self.state, images[None], self.prev_action, self.is_first, self.view_mask)
         action = self.agent.act(self.state, deterministic=self.deterministic).cpu()
         if self.record_features:

@@ -27,6 +27,7 @@ from pathlib import Path
 import torch
 
 from mvd_pipeline.config import Recipe
+from mvd_pipeline.data.decode import stored_image_size
 from mvd_pipeline.data.features import image_key
 from mvd_pipeline.data.location import repo_id_of
 from mvd_pipeline.data.writer import BackgroundDatasetWriter, check_metadata, is_lerobot_dataset, read_info
@@ -185,13 +186,16 @@ def _finetune(
     # resume rebuilds exactly that one.
     recipe = dataclasses.replace(recipe, method=agent.method, agent=agent.config)
     episode_steps = ft.episode_steps or None
-    # The environment renders at the model's size and steps at its data's action repeat.
+    # The environment renders at the size the dataset stores (the model's for a new one), so new episodes
+    # keep its schema; the policy and the cache resize them to the model's size, as pretraining's cache
+    # did (a 48-pixel dataset trains a 64-pixel model). It steps at the data's action repeat.
+    stored = read_info(dataset)["features"] if is_lerobot_dataset(dataset) else {}
+    render_size = (stored_image_size(stored, views, dataset.name) if stored else None) or agent.image_size
     env_settings = dict(
-        size=agent.image_size, action_repeat=action_repeat, views=views, seed=train.seed, episode_steps=episode_steps
+        size=render_size, action_repeat=action_repeat, views=views, seed=train.seed, episode_steps=episode_steps
     )
     env = make_env(task, **env_settings)  # the prefill's and the dataset spec's; the actor makes its own
     # Keep the storage kind (video or PNG images) of an existing dataset; new ones store video.
-    stored = read_info(dataset)["features"] if is_lerobot_dataset(dataset) else {}
     video = not stored or any(stored.get(image_key(v), {}).get("dtype") == "video" for v in views)
     spec = dataset_spec_for_env(task, env, dataset, repo_id_of(dataset), video=video)
 

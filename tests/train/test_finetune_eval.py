@@ -311,6 +311,44 @@ def test_the_image_size_travels_with_the_data(tmp_path, mvd):
     assert len(json.loads((tmp_path / "e.json").read_text())["results"][0]["returns"]) == 1
 
 
+def test_a_48_pixel_dataset_finetunes_its_64_pixel_model_and_keeps_its_own_schema(tmp_path, mvd):
+    """48 is no size the convolutions take, so the model trains at 64 on resized frames; finetune renders
+    at the dataset's 48 (its new episodes keep the schema) and the policy and the cache resize them."""
+    dataset = collect(
+        CollectConfig(
+            task="pendulum_dual", episodes=2, repo_id="t/odd", root=tmp_path, episode_steps=STEPS, size=48, video=False
+        ),
+        show_progress=False,
+    ).path
+    run, ft = tmp_path / "pre", tmp_path / "ft"
+    pre = mvd("pretrain", "--dataset", str(dataset), "--method", "dreamer", "--steps", "2", "--out", str(run), *SMOKE)
+    assert pre.returncode == 0, pre.stderr
+    assert load_checkpoint(run).agent_description["image_size"] == 64
+    tuned = mvd(
+        "finetune",
+        "--task",
+        "pendulum_dual",
+        "--from",
+        str(run),
+        "--dataset",
+        str(dataset),
+        "--out",
+        str(ft),
+        "--env-steps",
+        str(STEPS),
+        "--episode-steps",
+        str(STEPS),
+        "--set",
+        "finetune.eval_every=100000",
+        *SMOKE,
+    )
+    assert tuned.returncode == 0, tuned.stderr
+    info = json.loads((dataset / "meta" / "info.json").read_text())
+    assert info["total_episodes"] == 3
+    assert info["features"]["observation.images.above"]["shape"][:2] == [48, 48]
+    assert load_checkpoint(ft).agent_description["image_size"] == 64
+
+
 def test_finetune_from_a_run_takes_its_recipe_and_this_commands_settings(pretrained, tmp_path, mvd):
     """Without --recipe, `finetune --from` goes on with the pretrained run's recipe (smoke sizes here,
     not base's), lays --set over it and trains with those values; a size the checkpoint does not have
