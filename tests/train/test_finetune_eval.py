@@ -252,18 +252,17 @@ def test_eval_plays_baselines_on_the_same_seeds(pretrained, mvd, tmp_path):
     assert bad.returncode == 2 and "unknown baseline 'oracle'" in bad.stderr
 
 
-def test_the_image_size_travels_with_the_data(tmp_path, mvd):
-    """A dataset collected at 32 pixels pretrains a 32-pixel model, which finetunes and evaluates in a
-    32-pixel environment (48, the size the issue suggests, is not one the convolutions take: 16, 32,
-    64, 128, ...; such a dataset trains at 64 with resized frames)."""
+def pretrain_then_finetune(tmp_path, mvd, size: int, model_size: int):
+    """A 2-episode pendulum dataset at `size` pixels -> 2 pretrain updates (the model at `model_size`)
+    -> a one-episode finetune into the same dataset. Returns (dataset, pretrain run, finetune run, its process)."""
     dataset = collect(
         CollectConfig(
             task="pendulum_dual",
             episodes=2,
-            repo_id="t/small",
+            repo_id="t/sized",
             root=tmp_path,
             episode_steps=STEPS,
-            size=32,
+            size=size,
             video=False,
         ),
         show_progress=False,
@@ -271,7 +270,7 @@ def test_the_image_size_travels_with_the_data(tmp_path, mvd):
     run, ft = tmp_path / "pre", tmp_path / "ft"
     pre = mvd("pretrain", "--dataset", str(dataset), "--method", "dreamer", "--steps", "2", "--out", str(run), *SMOKE)
     assert pre.returncode == 0, pre.stderr
-    assert load_checkpoint(run).agent_description["image_size"] == 32
+    assert load_checkpoint(run).agent_description["image_size"] == model_size
     tuned = mvd(
         "finetune",
         "--task",
@@ -290,6 +289,14 @@ def test_the_image_size_travels_with_the_data(tmp_path, mvd):
         "finetune.eval_every=100000",
         *SMOKE,
     )
+    return dataset, run, ft, tuned
+
+
+def test_the_image_size_travels_with_the_data(tmp_path, mvd):
+    """A dataset collected at 32 pixels pretrains a 32-pixel model, which finetunes and evaluates in a
+    32-pixel environment (48, the size the issue suggests, is not one the convolutions take: 16, 32,
+    64, 128, ...; such a dataset trains at 64 with resized frames)."""
+    dataset, _, ft, tuned = pretrain_then_finetune(tmp_path, mvd, size=32, model_size=32)
     assert tuned.returncode == 0, tuned.stderr
     info = json.loads((dataset / "meta" / "info.json").read_text())
     assert info["total_episodes"] == 3  # the appended episode has the dataset's 32-pixel schema
@@ -314,34 +321,7 @@ def test_the_image_size_travels_with_the_data(tmp_path, mvd):
 def test_a_48_pixel_dataset_finetunes_its_64_pixel_model_and_keeps_its_own_schema(tmp_path, mvd):
     """48 is no size the convolutions take, so the model trains at 64 on resized frames; finetune renders
     at the dataset's 48 (its new episodes keep the schema) and the policy and the cache resize them."""
-    dataset = collect(
-        CollectConfig(
-            task="pendulum_dual", episodes=2, repo_id="t/odd", root=tmp_path, episode_steps=STEPS, size=48, video=False
-        ),
-        show_progress=False,
-    ).path
-    run, ft = tmp_path / "pre", tmp_path / "ft"
-    pre = mvd("pretrain", "--dataset", str(dataset), "--method", "dreamer", "--steps", "2", "--out", str(run), *SMOKE)
-    assert pre.returncode == 0, pre.stderr
-    assert load_checkpoint(run).agent_description["image_size"] == 64
-    tuned = mvd(
-        "finetune",
-        "--task",
-        "pendulum_dual",
-        "--from",
-        str(run),
-        "--dataset",
-        str(dataset),
-        "--out",
-        str(ft),
-        "--env-steps",
-        str(STEPS),
-        "--episode-steps",
-        str(STEPS),
-        "--set",
-        "finetune.eval_every=100000",
-        *SMOKE,
-    )
+    dataset, _, ft, tuned = pretrain_then_finetune(tmp_path, mvd, size=48, model_size=64)
     assert tuned.returncode == 0, tuned.stderr
     info = json.loads((dataset / "meta" / "info.json").read_text())
     assert info["total_episodes"] == 3
