@@ -102,8 +102,7 @@ def phases(learner: Learner):
     ]
     if wm.contrastive_head is not None:
         patches.append((wm.contrastive_head, "loss", "NCE + overshooting"))
-    for name, optimizer in learner.optimizers.items():
-        patches.append((optimizer, "step", "optimiser steps"))
+    patches += [(optimizer, "step", "optimiser steps") for optimizer in learner.optimizers.values()]
     saved = []
     for owner, attr, label in patches:
         # An instance's patch shadows its class's method and is deleted after; a module or class
