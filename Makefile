@@ -73,8 +73,6 @@ bench: $(STAMP)
 	$(PY) bench/bench_sampler.py
 	$(PY) bench/bench_pretrain.py
 	$(PY) bench/profile_update.py --time-only
-	$(PY) bench/profile_update.py --time-only --size paper --method dreamerv2 --views 1
-	$(PY) bench/profile_update.py --time-only --size paper --method mvdreamingv2 --views 2
 	$(PY) bench/bench_update.py
 
 # Learning check (not a test): mvdreamingv2 and dreamingv2 on reacher_blind and pendulum_dual, pretrain

@@ -91,6 +91,11 @@ def _batches(episodes: Iterable[dict], max_frames: int):
         yield batch
 
 
+def check_features(kind: str, name: str = "probe features") -> None:
+    if kind not in FEATURES:
+        raise UserError(f"unknown {name} {kind!r}; known: {', '.join(FEATURES)}")
+
+
 @torch.no_grad()
 def episode_features(
     agent,
@@ -114,8 +119,7 @@ def episode_features(
     subset's fusion mask (an all-True mask fuses exactly as no mask) over embeddings computed once;
     stacked rows carry their subset's images with the absent cameras black.
     """
-    if kind not in FEATURES:
-        raise UserError(f"unknown probe features {kind!r}; known: {', '.join(FEATURES)}")
+    check_features(kind)
     wm = agent.world_model
     device = agent.device
     out: dict[str, list[np.ndarray]] = {name: [] for name, _ in subsets}
@@ -689,8 +693,7 @@ def probe_run(
     from mvd_pipeline.data.writer import read_info
     from mvd_pipeline.runs.checkpoint import agent_from_checkpoint, load_checkpoint
 
-    if features not in FEATURES:
-        raise UserError(f"unknown --features {features!r}; known: {', '.join(FEATURES)}")
+    check_features(features, "--features")  # before anything is loaded
     if episodes is not None and episodes < MIN_EPISODES:
         raise UserError(f"--episodes must be at least {MIN_EPISODES} (fit on some, score on others), not {episodes}")
     checkpoint = load_checkpoint(run)

@@ -54,9 +54,8 @@ class AgentPolicy:
         self._rng = np.random.default_rng([seed, 0xAC7])
 
     def act(self, observation: StepResult) -> np.ndarray:
-        size = self.agent.image_size  # frames of another size are resized as the dataset cache resizes them
-        frames = [observation.images[v] for v in self.views]
-        frames = [f if f.shape[:2] == (size, size) else to_square(f[None], size)[0] for f in frames]
+        # frames of another size are resized as the dataset cache resizes them (to_square keeps the rest)
+        frames = [to_square(observation.images[v][None], self.agent.image_size)[0] for v in self.views]
         images = torch.from_numpy(np.stack(frames)).permute(0, 3, 1, 2)
         self.state = self.agent.observe(self.state, images[None], self.prev_action, self.is_first, self.view_mask)
         action = self.agent.act(self.state, deterministic=self.deterministic).cpu()

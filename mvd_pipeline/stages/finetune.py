@@ -190,7 +190,7 @@ def _finetune(
     # keep its schema; the policy and the cache resize them to the model's size, as pretraining's cache
     # did (a 48-pixel dataset trains a 64-pixel model). It steps at the data's action repeat.
     stored = read_info(dataset)["features"] if is_lerobot_dataset(dataset) else {}
-    render_size = (stored_image_size(stored, views, dataset.name) if stored else None) or agent.image_size
+    render_size = stored_image_size(stored, views, dataset.name) or agent.image_size
     env_settings = dict(
         size=render_size, action_repeat=action_repeat, views=views, seed=train.seed, episode_steps=episode_steps
     )
