@@ -58,7 +58,7 @@ class WorldModelConfig:
     # k = 1..K steps open loop from the posterior at t with the executed actions, each term weighted as
     # the one-step reward loss. The actor learns from such rollouts; on reacher, rolled with the expert's
     # actions, they predicted 0.01-0.16 reward a step on far targets while the real one rose to 2. One
-    # reacher run with K = 5 finetuned worse than without (README, *Does it learn?*).
+    # reacher run with K = 5 finetuned worse than without (docs/results.md).
     reward_overshooting: int = 0
     continue_head: bool = False  # predict 1 - is_terminal (DMC never terminates: off, as DreamerV2)
     continue_loss_scale: float = 1.0
@@ -119,7 +119,7 @@ class BehaviorConfig:
     # Imagined reward = mean - this * std over the world model's reward heads (MOPO's penalty, Yu et
     # al. 2020, on the reward only), so an actor trained on an offline model cannot profit from states
     # the data never showed. 0: off (Dreamer). Needs world_model.reward_heads >= 2. Measured on reacher it
-    # changes nothing: the heads agree on the states the actor exploits (README, Does it learn?).
+    # changes nothing: the heads agree on the states the actor exploits (docs/results.md).
     reward_pessimism: float = 0.0
     target_update_every: int = 100  # hard copy of the critic every 100 updates (DreamerV2)
     target_update_fraction: float = 1.0  # 1: copy; < 1: EMA step of this size at each update

@@ -3,7 +3,7 @@
 "glorot" (the default): DreamerV2's, which is Keras's default for its Dense and Conv2D layers:
 Glorot-uniform weights (variance 2 / (fan_in + fan_out)) and zero biases, output layers included.
 "torch": PyTorch's own defaults (kaiming-uniform with a = sqrt(5), i.e. variance 1 / (3 fan_in), and
-uniform biases). Measured on real reacher frames at learn_small (README, *Does it learn?*): with
+uniform biases). Measured on real reacher frames at learn_small (docs/results.md): with
 PyTorch's defaults each layer shrinks its input and the uniform biases add a constant, so the
 posterior's image term varies 0.045 times as much as its h term and the NCE gradient reaching its
 image layer is 6e-8 a parameter, below Adam's eps; Glorot with zero biases gives 0.20 and 20x the
