@@ -83,6 +83,11 @@ class WorldModelConfig:
     # > 0: score by cosine similarity / this temperature (SimCLR, MoCo; CURL-like sharpness from the first
     # update) instead of Dreaming's <P_s s, P_e e> / sqrt(contrastive_dim), whose scores start near 0
     nce_temperature: float = 0.0
+    # Weight of a second InfoNCE term (same anchors, overshooting and positives) whose negatives are only
+    # the other steps of the anchor's own sequence (0: off, the paper's objective). Across sequences a
+    # reacher's target alone tells frames apart, so the paper's term is first solved by the target
+    # while the 2-pixel arm is left unread (issue 25); within a sequence only what moves can.
+    nce_sequence_scale: float = 0.0
     nce_state: str = "sample"  # the scored state: "sample" (h, z) or "mean" (h, E[z]); see world_model.loss
     # PoE only: drop each view from the fusion with this probability per training sequence (at least
     # one is kept), while the NCE targets and the decoder still see every present view. Off in the

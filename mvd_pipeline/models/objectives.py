@@ -114,6 +114,14 @@ def neighbours(b: int, t: int, window: int, device=None) -> torch.Tensor | None:
     return (same[:, None, :, None] & near[None, :, None, :]).reshape(b * t, b * t)
 
 
+def other_sequences(b: int, t: int, device=None) -> torch.Tensor:
+    """(B*T, B*T) bool: steps of another sequence of the batch. Excluding them leaves as negatives only
+    the anchor's own sequence, where what stays constant in an episode (a reacher's target, the
+    scene) tells no step from another, so only what moves can."""
+    same = torch.eye(b, dtype=torch.bool, device=device)
+    return (~same)[:, None, :, None].expand(b, t, b, t).reshape(b * t, b * t)
+
+
 def standardize_features(x: torch.Tensor, valid: torch.Tensor | None, dim: int, eps: float = 1e-8) -> torch.Tensor:
     """x scaled to zero mean, unit variance along `dim` over the entries that `valid` keeps."""
     x = x.float()
@@ -188,21 +196,26 @@ class ContrastiveHead(nn.Module):
         )
         return loss.mean(), accuracy.mean()
 
-    def loss(self, feat, crop_embed, action, is_first, target_mask=None):
+    def loss(self, feat, crop_embed, action, is_first, target_mask=None, within_sequence=False):
         """feat (B, T, F); crop_embed (B, T, V, E); target_mask (B, T, V) or None.
+        within_sequence: the negatives are the other steps of the anchor's own sequence only.
         Returns (loss per k (K+1,), accuracy per k (K+1,))."""
         b, t, v = crop_embed.shape[:3]
         states = self.state_proj(feat)
         targets = self.embed_proj(crop_embed).reshape(b * t, v, -1)
         anchors, valid = self.overshoot(states, action, is_first)
         kk = anchors.shape[0]
+        excluded = neighbours(b, t, self.exclude_window, crop_embed.device)
+        if within_sequence:
+            others = other_sequences(b, t, crop_embed.device)
+            excluded = others if excluded is None else excluded | others
         return multiview_info_nce(
             anchors.reshape(kk, b * t, -1),
             targets,
             None if target_mask is None else target_mask.reshape(b * t, v),
             None if kk == 1 else valid.reshape(kk, b * t),
             standardize=self.standardize,
-            excluded=neighbours(b, t, self.exclude_window, crop_embed.device),
+            excluded=excluded,
             temperature=self.temperature,
         )
 

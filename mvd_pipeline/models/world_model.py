@@ -54,6 +54,8 @@ class WorldModel(nn.Module):
         self.decoder = ConvDecoder(feat, 3 * num_views, c.cnn_depth, image_size, c.act, c.cnn_norm)
         if c.reward_heads < 1:
             raise UserError(f"world_model.reward_heads is {c.reward_heads}; it needs at least 1")
+        if c.nce_sequence_scale < 0:
+            raise UserError(f"world_model.nce_sequence_scale is {c.nce_sequence_scale}; use 0 (off) or a weight > 0")
         if c.reward_overshooting < 0:
             raise UserError(f"world_model.reward_overshooting is {c.reward_overshooting}; use 0 (off) or K >= 1 steps")
         self.reward_head = MLP(feat, c.mlp_units, c.mlp_layers, 1, c.act, c.norm)
@@ -235,6 +237,13 @@ class WorldModel(nn.Module):
                 metrics["nce_overshoot"] = nce[1:].sum()
                 metrics["nce_accuracy_overshoot"] = accuracy[-1]  # at the farthest distance K
                 nce_loss = nce_loss + c.overshooting_scale * nce[1:].sum()
+            if c.nce_sequence_scale > 0:
+                within, within_accuracy = self.contrastive_head.loss(
+                    nce_feat, crop_embed, action, is_first, mask, within_sequence=True
+                )
+                metrics["nce_within_sequence"] = within[0]
+                metrics["nce_within_sequence_accuracy"] = within_accuracy[0]
+                nce_loss = nce_loss + c.nce_sequence_scale * (within[0] + c.overshooting_scale * within[1:].sum())
             metrics["nce_loss"] = nce_loss
             loss = loss + c.contrastive_scale * nce_loss
         metrics["model_loss"] = loss  # the representation loss proper (the probe below is apart)

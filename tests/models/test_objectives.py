@@ -2,7 +2,13 @@ import math
 
 import torch
 
-from mvd_pipeline.models.objectives import ContrastiveHead, image_log_loss, multiview_info_nce, neighbours
+from mvd_pipeline.models.objectives import (
+    ContrastiveHead,
+    image_log_loss,
+    multiview_info_nce,
+    neighbours,
+    other_sequences,
+)
 
 
 def reference_nce(anchors, targets, mask=None):
@@ -240,3 +246,54 @@ def test_a_temperature_scores_by_cosine_so_the_scale_of_the_projections_does_not
     plain, _ = multiview_info_nce(anchors, targets)
     plain_scaled, _ = multiview_info_nce(10 * anchors, 3 * targets)
     assert abs(plain_scaled.item() - plain.item()) > 0.5  # without it, the scale does matter
+
+
+def test_within_sequence_negatives_ask_for_what_moves_not_for_what_an_episode_keeps():
+    # Embeddings = a code constant over each sequence (a reacher's target) in dims 0-3 plus a code that
+    # changes every step (the arm) in dims 4-11. An anchor holding only the constant code solves the
+    # batch's NCE but not the within-sequence one, which stays exactly at its chance, log(2T - 1).
+    b, t, v, p = 4, 8, 2, 12
+    episode = torch.zeros(b, 1, p)
+    episode[:, 0, :4] = 6 * torch.eye(b)
+    moving = torch.zeros(b, t, p)
+    moving[:, :, 4:] = 6 * torch.eye(t)
+    targets = (episode + moving).reshape(b * t, 1, p).expand(-1, v, -1)
+    within = other_sequences(b, t)
+    assert within.shape == (b * t, b * t) and not within[:t, :t].any() and within[:t, t:].all()
+
+    def nce(anchors, excluded=None):
+        return multiview_info_nce(anchors.reshape(1, b * t, p), targets, excluded=excluded)[0].item()
+
+    constant = episode.expand(b, t, p)
+    # the batch's NCE is solved as far as the episode goes: the other sequences no longer count
+    assert nce(constant) < math.log(2 * t - 1) + 0.01 < math.log(2 * b * t - 1) - 1
+    assert abs(nce(constant, within) - math.log(2 * t - 1)) < 1e-5
+    assert nce(moving, within) < 0.01  # only the moving part helps within a sequence
+
+
+def test_the_within_sequence_term_is_added_with_its_weight_and_a_negative_weight_is_refused():
+    import pytest
+    from helpers_models import random_batch, tiny_config
+
+    from mvd_pipeline.errors import UserError
+    from mvd_pipeline.models import build_agent
+
+    batch = random_batch(v=2)
+    losses = {}
+    for scale in (0.0, 0.5):
+        config = tiny_config()
+        config.world_model.nce_sequence_scale = scale
+        torch.manual_seed(0)
+        agent = build_agent("mvdreamingv2", 2, 2, 16, config)
+        torch.manual_seed(1)  # the same crops and samples
+        _, metrics, _, _ = agent.world_model.loss(batch)
+        losses[scale] = metrics
+    assert "nce_within_sequence" not in losses[0.0]
+    within = losses[0.5]["nce_within_sequence"]
+    assert 0 < within < math.log(2 * batch["action"].shape[1] - 1) + 1
+    torch.testing.assert_close(losses[0.5]["nce"], losses[0.0]["nce"])
+    assert losses[0.5]["nce_loss"] > losses[0.0]["nce_loss"] + 0.5 * within - 1e-4
+    config = tiny_config()
+    config.world_model.nce_sequence_scale = -1.0
+    with pytest.raises(UserError, match="nce_sequence_scale"):
+        build_agent("mvdreamingv2", 2, 2, 16, config)
