@@ -1,4 +1,4 @@
-"""Recipes: typed dataclass configs filled from TOML files in `recipes/` and CLI overrides.
+"""Recipes: typed dataclass configs filled from TOML files in `mvd_pipeline/recipes/` and CLI overrides.
 
 A recipe file holds every hyperparameter in sections that mirror the dataclasses:
 
@@ -17,6 +17,7 @@ after the files. An unknown section or key is a one-line error naming it.
 from __future__ import annotations
 
 import dataclasses
+import importlib.resources
 import tomllib
 import typing
 from dataclasses import dataclass, field
@@ -26,7 +27,9 @@ from mvd_pipeline.errors import UserError
 from mvd_pipeline.models.config import AgentConfig
 from mvd_pipeline.views import parse_views
 
-RECIPE_DIR = Path(__file__).resolve().parents[1] / "recipes"
+# Package data (pyproject's package-data), so an installed, non-editable package finds them too.
+# setuptools installs packages unzipped, so the resource is a real folder.
+RECIPE_DIR = Path(str(importlib.resources.files("mvd_pipeline") / "recipes"))
 # Keys a recipe may carry for other readers: `extends` (the loader), `[reproduce]` (the Table 1
 # orchestrator: task, seeds, collection budget). The training stages ignore them.
 PASSIVE_SECTIONS = ("extends", "reproduce")

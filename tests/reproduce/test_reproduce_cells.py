@@ -1,4 +1,4 @@
-"""Table 1 cell recipes and profiles: one file per cell, stating only task and method."""
+"""Table 1 cells and profiles: the cells derived from the rows and the method table, one shared base."""
 
 import tomllib
 
@@ -20,14 +20,15 @@ from mvd_pipeline.stages.reproduce.cells import (
 )
 
 
-def test_one_file_per_table1_cell_stating_only_task_and_method():
+def test_the_cells_are_the_rows_times_the_methods_the_cameras_allow_and_the_paper_reports():
     names = cell_names()
     expected = {f"{t}_{m}" for t in ROWS for m in METHODS if PAPER[t][m] is not None}
     assert set(names) == expected and len(names) == 22  # Lift (single-view) has the four baselines only
+    assert sorted(p.name for p in TABLE_DIR.glob("*.toml")) == ["base.toml"]  # no file per cell
     for name in names:
-        data = tomllib.loads((TABLE_DIR / f"{name}.toml").read_text())
-        assert data.keys() == {"extends", "method", "reproduce"} and data["extends"] == "table1/base"
-        assert data["reproduce"].keys() == {"task"} and f"{data['reproduce']['task']}_{data['method']}" == name
+        cell = resolve_cell(name, "paper")
+        assert f"{cell.task}_{cell.method}" == name
+        assert tomllib.loads(cell.recipe_toml)["method"] == cell.method
 
 
 def test_profiles_resolve_every_cell_into_a_stage_recipe(tmp_path):
@@ -109,6 +110,10 @@ def test_a_profile_extends_a_size_recipe_and_never_sets_the_method(tmp_path, mon
     with pytest.raises(UserError) as err:
         resolve_cell("lift_dreamer", "mine")
     assert "sets method" in str(err.value) and "\n" not in str(err.value)
+    _write(tmp_path / "other.toml", 'extends = "smoke"\n[reproduce]\ntask = "pendulum_dual"\n')
+    with pytest.raises(UserError) as err:
+        resolve_cell("lift_dreamer", "other")
+    assert "the task is the cell's" in str(err.value) and "\n" not in str(err.value)
 
 
 def _write(path, text):

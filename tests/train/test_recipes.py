@@ -67,3 +67,35 @@ def test_views_are_one_typed_tuple_from_every_source(tmp_path):
     assert Recipe.from_dict({"train": {"views": ""}}).train.views == ()
     with pytest.raises(UserError, match="camera names"):
         load_recipe("base", ["train.views=[1, 2]"])
+
+
+def test_an_installed_package_finds_its_recipes(tmp_path):
+    """A wheel (what `pip install .` installs) carries every recipe, and the package loads them from
+    its own folder, not from a checkout."""
+    import subprocess
+    import sys
+    import zipfile
+
+    repo = RECIPE_DIR.parents[1]
+    subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w", tmp_path, repo],
+        check=True,
+        capture_output=True,
+    )
+    (wheel,) = tmp_path.glob("mvd_pipeline-*.whl")
+    site = tmp_path / "site"
+    with zipfile.ZipFile(wheel) as z:
+        shipped = {n for n in z.namelist() if n.endswith(".toml")}
+        z.extractall(site)
+    on_disk = {str(p.relative_to(repo)) for p in RECIPE_DIR.rglob("*.toml")}
+    assert shipped == on_disk and "mvd_pipeline/recipes/table1/profiles/paper.toml" in shipped
+    check = (
+        "import mvd_pipeline, mvd_pipeline.config as c; from mvd_pipeline.stages.reproduce.cells import load_cells;"
+        "print(mvd_pipeline.__file__); print(c.load_recipe('learn_small').train.batch_size, len(load_cells('smoke')))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", check], cwd=tmp_path, env={"PYTHONPATH": str(site)}, capture_output=True, text=True
+    )
+    assert out.returncode == 0, out.stderr
+    where, loaded = out.stdout.splitlines()
+    assert where.startswith(str(site)) and loaded == "8 22"

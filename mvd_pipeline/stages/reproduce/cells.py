@@ -1,21 +1,24 @@
 """Table 1 as data: its rows, columns and the paper's numbers; the cell recipes and the profiles.
 
-A *cell* is one file `recipes/table1/TASK_METHOD.toml` (it extends `table1/base`). A *profile* is one
-layer `recipes/table1/profiles/PROFILE.toml` applied on top of every cell (it may `extends` a size recipe
-such as `smoke`; its chain is merged into the one layer). Besides the
-stage sections ([train], [finetune], [agent], [world_model], [behavior], `method`) the chain may set
-a `[reproduce]` section, read only by the orchestrator:
+A *cell* is one (task, method) pair of Table 1, named TASK_METHOD: every row of `ROWS` times every
+method of the method table that the task's cameras allow (a multi-view method needs two), so Lift
+(single-view) has the four baselines only. A cell has no file of its own: it is recipes/table1/base.toml
+with its method and task. A *profile* is one layer `recipes/table1/profiles/PROFILE.toml` applied on
+top of every cell (it may `extends` a size recipe such as `smoke`; its chain is merged into the one
+layer). Besides the stage sections ([train], [finetune], [agent], [world_model], [behavior], `method`)
+the chain may set a `[reproduce]` section, read only by the orchestrator:
 
     [reproduce]
-    task = "pendulum_dual"   # the environment (cell files set it)
+    task = "pendulum_dual"   # the environment (the cell's)
     seeds = 3                # runs per cell, train.seed = 0 .. seeds-1
     collect_episodes = 5     # random prefill episodes collected per run
     episode_steps = 0        # agent steps per episode in every stage (0 = the task's own)
     eval_episodes = 10       # final evaluation episodes per run
 
-`resolve_cell` merges base -> table1/base -> cell -> profile, splits off [reproduce], checks the rest
-through `mvd_pipeline.config.load_recipe` (unknown keys are one-line errors) and returns the stage
-recipe as flat TOML text, which each run writes to RUN/recipe.toml and hands to every stage.
+`resolve_cell` merges base -> table1/base -> the cell's method and task -> profile, splits off
+[reproduce], checks the rest through `mvd_pipeline.config.load_recipe` (unknown keys are one-line
+errors) and returns the stage recipe as flat TOML text, which each run writes to RUN/recipe.toml
+and hands to every stage.
 """
 
 from __future__ import annotations
@@ -31,10 +34,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from mvd_pipeline.config import RECIPE_DIR, Recipe, _read_recipe_file, flat_recipe, load_recipe
+from mvd_pipeline.envs import get_task_spec
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.models.methods import METHODS as METHOD_TABLE
+from mvd_pipeline.models.methods import get_method, min_views
 
 TABLE_DIR = RECIPE_DIR / "table1"
+TABLE_BASE = TABLE_DIR / "base.toml"  # what every cell shares: the paper profile's protocol
 PROFILE_DIR = TABLE_DIR / "profiles"
 
 # Table 1's columns in the paper's order, with the labels it prints: the method table's.
@@ -89,6 +95,14 @@ PAPER = {
     },
 }
 
+# Table 1's cells, name -> (task, method), in the table's order: a method the task's cameras allow.
+CELLS = {
+    f"{task}_{method}": (task, method)
+    for task in ROWS
+    for method in METHODS
+    if len(get_task_spec(task).default_views) >= min_views(method)
+}
+
 REPRODUCE_DEFAULTS = {"task": "", "seeds": 3, "collect_episodes": 5, "episode_steps": 0, "eval_episodes": 10}
 _REPRODUCE_TYPES = {"task": str, "seeds": int, "collect_episodes": int, "episode_steps": int, "eval_episodes": int}
 
@@ -119,7 +133,7 @@ def profiles() -> list[str]:
 
 
 def cell_names() -> list[str]:
-    return sorted(p.stem for p in TABLE_DIR.glob("*.toml") if p.stem != "base")
+    return sorted(CELLS)
 
 
 def table_order(name: str, task: str, method: str) -> tuple:
@@ -182,7 +196,7 @@ def _profile_layer(path: Path) -> dict:
     except UserError as e:
         raise UserError(f"profile {path}: {e}") from None
     if "method" in chain[-1][1]:
-        raise UserError(f"profile {path} sets method; the method is the cell's (recipes/table1/TASK_METHOD.toml)")
+        raise UserError(f"profile {path} sets method; the method is the cell's (the name TASK_METHOD)")
     layer: dict = {}
     for _, data in chain:
         _merge(layer, {k: copy.deepcopy(v) for k, v in data.items() if k not in ("extends", "method")})
@@ -190,12 +204,14 @@ def _profile_layer(path: Path) -> dict:
 
 
 def resolve_cell(name: str, profile: str) -> Cell:
-    path = TABLE_DIR / f"{name}.toml"
-    if not path.is_file():
+    if name not in CELLS:
         raise UserError(f"no Table 1 cell {name!r}; known cells: {', '.join(cell_names())}")
+    task, method = CELLS[name]
+    path = TABLE_BASE
     merged: dict = {}
     for _, data in _read_recipe_file(path):
         _merge(merged, copy.deepcopy(data))
+    _merge(merged, {"method": method, "reproduce": {"task": task}})
     _merge(merged, _profile_layer(_profile_path(profile)))
 
     repro = {**REPRODUCE_DEFAULTS, **merged.pop("reproduce", {})}
@@ -205,11 +221,8 @@ def resolve_cell(name: str, profile: str) -> Cell:
             raise UserError(f"unknown key reproduce.{key} in the chain of {path}; known: {', '.join(_REPRODUCE_TYPES)}")
         if not isinstance(value, kind) or isinstance(value, bool):
             raise UserError(f"reproduce.{key} = {value!r} in the chain of {path} should be of type {kind.__name__}")
-    if not repro["task"]:
-        raise UserError(f'cell {path} names no task: add [reproduce] task = "..."')
-    from mvd_pipeline.envs import get_task_spec
-
-    get_task_spec(repro["task"])  # an unknown task is a one-line error
+    if repro["task"] != task:
+        raise UserError(f"reproduce.task is set in the chain of {path} or profile {profile}; the task is the cell's")
     for key in ("seeds", "collect_episodes", "eval_episodes"):
         if repro[key] < 1:
             raise UserError(f"reproduce.{key} must be at least 1 (cell {name}, profile {profile})")
@@ -219,7 +232,7 @@ def resolve_cell(name: str, profile: str) -> Cell:
     text = dump_toml(
         merged,
         header=f"Table 1 cell {name}, profile {profile}: the stage recipe, resolved from\n"
-        f"recipes/table1/{name}.toml (and what it extends) + profiles/{profile}.toml.",
+        f"recipes/table1/base.toml (and what it extends) + method {method}, task {task} + profiles/{profile}.toml.",
     )
     recipe = _check_stage_recipe(text, name, profile)
     # The values that differ from the code's defaults: a new config field does not make finished runs
@@ -253,8 +266,6 @@ def _check_stage_recipe(text: str, name: str, profile: str):
         recipe = load_recipe(tmp)
     finally:
         os.unlink(tmp)
-    from mvd_pipeline.models import get_method
-
     get_method(recipe.method)
     return recipe
 
