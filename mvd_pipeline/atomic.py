@@ -39,6 +39,17 @@ def write_json_atomic(path: Path, data) -> Path:
     return write_text_atomic(path, json.dumps(data, indent=2) + "\n")
 
 
+def check_writable(path: Path, fix: str) -> None:
+    """A UserError unless `path` can be created (its nearest existing folder is writable): checked
+    before the work that would end in writing it, so bad input costs nothing. `fix`: what to do."""
+    from mvd_pipeline.errors import UserError
+
+    path = Path(path)
+    parent = next(p for p in [path.parent, *path.parent.parents] if p.exists())
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise UserError(f"cannot write {path}: {parent} is not writable; {fix}")
+
+
 def save_figure_atomic(fig, path: Path, dpi: int = 110) -> Path:
     """A matplotlib figure as a PNG (or whatever `path`'s suffix says); the figure is closed."""
     import matplotlib.pyplot as plt

@@ -444,6 +444,77 @@ def probe(
 
 @app.command()
 @_one_line_errors
+def diagnose(
+    run: Annotated[Path, typer.Argument(help="A run folder (its newest checkpoint) or a checkpoint folder.")],
+    task: Annotated[str, typer.Option(help="Task to play, e.g. reacher_blind.")],
+    what: Annotated[
+        str,
+        typer.Option(
+            help="reach (random steps, then the expert: its real reward against the model's posterior, prior "
+            "and actor in imagination), plan (the expert's and the actor's plans, real and as the model rates "
+            "them), parked (the actor's settled states: real reward against the reward head), imagination "
+            "(windows of real episodes: real reward against the model's), finger (reacher: where the actor puts "
+            "the finger) or reward-targets (reacher: the reward head on a dataset's episodes)."
+        ),
+    ],
+    seeds: Annotated[
+        int | None,
+        typer.Option(help="Episodes, on seeds FIRST_SEED + i (default: reach 20, imagination 4, the others 10)."),
+    ] = None,
+    first_seed: Annotated[
+        int | None, typer.Option(help="Seed of the first episode (default: 1000000, mvd eval's).")
+    ] = None,
+    horizon: Annotated[
+        int | None, typer.Option(help="reach, plan, imagination: imagined steps (default: 15, 30, 15).")
+    ] = None,
+    steps: Annotated[
+        int | None,
+        typer.Option(help="parked, imagination, finger: agent steps per episode (default: 100, 300, the task's)."),
+    ] = None,
+    policy: Annotated[
+        str | None, typer.Option(help="imagination: who acts, actor (default), expert or random.")
+    ] = None,
+    noise: Annotated[float | None, typer.Option(help="imagination: as mvd collect's, for --policy expert.")] = None,
+    random_segments: Annotated[
+        float | None, typer.Option(help="imagination: as mvd collect's, for --policy expert (e.g. 0.5).")
+    ] = None,
+    dataset: Annotated[
+        str | None, typer.Option(help="reward-targets: a dataset folder or Hub id USER/NAME (new targets).")
+    ] = None,
+    root: Annotated[Path, typer.Option(help="Datasets root for Hub ids.")] = Path("datasets"),
+    json_out: Annotated[Path | None, typer.Option("--json", help="Also write the full result here (JSON).")] = None,
+    device: Annotated[str, typer.Option(help="cpu or cuda.")] = "cpu",
+):
+    """Where the world model is wrong: one diagnostic of a trained agent, measured against the simulator."""
+    from mvd_pipeline.atomic import check_writable, write_json_atomic
+    from mvd_pipeline.runs.probe import json_safe
+    from mvd_pipeline.stages.diagnose import diagnose as run_diagnose
+    from mvd_pipeline.stages.diagnose import format_report
+
+    if json_out is not None:
+        check_writable(json_out, "pass another --json")
+    result = run_diagnose(
+        run,
+        task,
+        what,
+        seeds,
+        first_seed=first_seed,
+        horizon=horizon,
+        steps=steps,
+        policy=policy,
+        noise=noise,
+        random_segments=random_segments,
+        dataset=dataset,
+        root=root,
+        device=device,
+    )
+    typer.echo(format_report(result))
+    if json_out is not None:
+        typer.echo(f"summary {write_json_atomic(json_out, json_safe(result))}")
+
+
+@app.command()
+@_one_line_errors
 def plot(
     runs: Annotated[list[Path], typer.Argument(help="Run folders with metrics.jsonl; several are overlaid.")],
     out: Annotated[Path | None, typer.Option(help="PNG path [default: RUN/curves.png for one run].")] = None,

@@ -22,6 +22,16 @@ def _wrap(angle):
     return (angle + np.pi) % (2 * np.pi) - np.pi
 
 
+def reacher_finger(angles) -> np.ndarray:
+    """The fingertip's (x, y) from the joint angles (..., 2) (shoulder, wrist): the arm's forward
+    kinematics, the shoulder at the origin. The target is finger + `to_target` of the state."""
+    q = np.asarray(angles, np.float64)
+    outer = q[..., 0] + q[..., 1]
+    return np.stack(
+        [_ARM * np.cos(q[..., 0]) + _HAND * np.cos(outer), _ARM * np.sin(q[..., 0]) + _HAND * np.sin(outer)], -1
+    )
+
+
 class _FeedbackExpert:
     """An expert that is a pure function of the simulator's state: nothing to reset per episode."""
 
@@ -40,10 +50,7 @@ class ReacherExpert(_FeedbackExpert):
     def act(self, observation) -> np.ndarray:
         s = self.env.expert_state()
         q, qdot = s["position"], s["velocity"]
-        finger = _ARM * np.array([np.cos(q[0]), np.sin(q[0])]) + _HAND * np.array(
-            [np.cos(q[0] + q[1]), np.sin(q[0] + q[1])]
-        )
-        target = finger + s["to_target"]  # the shoulder is at the origin
+        target = reacher_finger(q) + s["to_target"]  # the shoulder is at the origin
         reach = np.clip(np.linalg.norm(target), 1e-3, _ARM + _HAND - 1e-3)
         cos_elbow = (reach**2 - _ARM**2 - _HAND**2) / (2 * _ARM * _HAND)
         elbow = np.arccos(np.clip(cos_elbow, np.cos(_WRIST_LIMIT), 1.0))

@@ -199,7 +199,10 @@ def load_checkpoint(path: Path | str) -> Checkpoint:
 
 
 def check_same_model(
-    agent, checkpoint: Checkpoint, action: str, fix: str = "resume with the same --recipe, --set values and dataset views"
+    agent,
+    checkpoint: Checkpoint,
+    action: str,
+    fix: str = "resume with the same --recipe, --set values and dataset views",
 ) -> None:
     """A UserError unless `agent` has the checkpoint's method, inputs and every tensor's shape; it names
     the world-model sizes that differ. `action`: what cannot be done ("resume runs/x"); `fix`: how."""

@@ -35,7 +35,6 @@ Entry points: `probe_run` (`mvd probe`), `PretrainProbe` (pretrain's held-out me
 from __future__ import annotations
 
 import math
-import os
 import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -45,7 +44,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from mvd_pipeline.atomic import save_figure_atomic
+from mvd_pipeline.atomic import check_writable, save_figure_atomic
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.views import check_views
 
@@ -173,7 +172,12 @@ def episode_features(
             if kind == "embedding":
                 with torch.no_grad(), agent.autocast():
                     head = wm.contrastive_head
-                    embed = (embed if head is None else head.embed_proj(embed)).float().cpu().reshape(s, b, t, wm.experts, -1)
+                    embed = (
+                        (embed if head is None else head.embed_proj(embed))
+                        .float()
+                        .cpu()
+                        .reshape(s, b, t, wm.experts, -1)
+                    )
                 for j, (keep, (name, _)) in enumerate(zip(keeps, subsets)):
                     e = embed[j] if wm.stacked else embed[j][:, :, keep]
                     out[name].extend(e[i].reshape(t, -1).numpy() for i in range(b))
@@ -603,13 +607,14 @@ def _count(n: int, noun: str) -> str:
     return f"{n} {noun}{'' if n == 1 else 's'}"
 
 
-def _json_safe(value):
+def json_safe(value):
+    """`value` with every non-finite float as None: strict JSON (no NaN), which every reader parses."""
     if isinstance(value, float):
         return value if math.isfinite(value) else None
     if isinstance(value, dict):
-        return {str(k): _json_safe(v) for k, v in value.items()}
+        return {str(k): json_safe(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_json_safe(v) for v in value]
+        return [json_safe(v) for v in value]
     return value
 
 
@@ -688,8 +693,8 @@ def probe_run(
     JSON and PNG (each written to a temp name and renamed)."""
     from mvd_pipeline.atomic import write_json_atomic
     from mvd_pipeline.data.cache import EpisodeCache
-    from mvd_pipeline.data.location import open_dataset
     from mvd_pipeline.data.features import STATE, views_of
+    from mvd_pipeline.data.location import open_dataset
     from mvd_pipeline.data.writer import read_info
     from mvd_pipeline.runs.checkpoint import agent_from_checkpoint, load_checkpoint
 
@@ -727,9 +732,7 @@ def probe_run(
     json_path = Path(json_out) if json_out else run_dir / "probe" / f"{path.name}.json"
     plot_path = Path(plot_out) if plot_out else run_dir / "probe" / f"{path.name}.png"
     for target in (json_path, plot_path):
-        parent = next(p for p in [target.parent, *target.parent.parents] if p.exists())
-        if not os.access(parent, os.W_OK | os.X_OK):
-            raise UserError(f"cannot write {target}: {parent} is not writable; pass another --json/--plot")
+        check_writable(target, "pass another --json/--plot")
 
     agent = agent_from_checkpoint(checkpoint, device)
     cache = EpisodeCache.load_or_build(path, views=views, image_size=description["image_size"], progress=show_progress)
@@ -752,7 +755,8 @@ def probe_run(
         "features": {
             "state": f"(h, z) filtered with posterior modes, {agent.world_model.feat_dim} floats per step",
             "embedding": "the present cameras' image embeddings (in the NCE's score space where there is one), no RSSM",
-            "pixels": f"the present cameras' frames average-pooled to {PIXEL_PROBE_SIZE} x {PIXEL_PROBE_SIZE}, no model",
+            "pixels": f"the present cameras' frames average-pooled to {PIXEL_PROBE_SIZE} x {PIXEL_PROBE_SIZE}, "
+            "no model",
         }[features],
         "ridge": {
             "standardised": "features and targets, on the fit steps",
@@ -767,7 +771,7 @@ def probe_run(
     scored = _count(len(score), "held-out episode") if fit else f"{folds}-fold over {_count(len(score), 'episode')}"
     title = f"{description['method']} step {checkpoint.step} on {path.name}: linear probe of the state, {scored}"
     write_plot(plot_path, rows, groups, title)
-    write_json_atomic(json_path, _json_safe(summary))
+    write_json_atomic(json_path, json_safe(summary))
     how = (
         f"ridge fit on {_count(len(fit), 'episode')} ({steps['fit']} steps), R^2 on "
         f"{_count(len(score), 'held-out episode')} ({steps['score']} steps)"
@@ -800,6 +804,7 @@ __all__ = [
     "fit_and_score",
     "fit_ridge",
     "format_table",
+    "json_safe",
     "mean_r2",
     "metric_values",
     "probe_run",

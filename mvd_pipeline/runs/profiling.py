@@ -57,7 +57,8 @@ class UpdateProfile:
         lines = [f"{'phase':<34} {'fwd ms':>8} {'bwd ms':>8} {'total ms':>9} {'share':>6}"]
         for r in self.rows:
             lines.append(
-                f"{r.phase:<34} {r.forward_ms:>8.1f} {r.backward_ms:>8.1f} {r.total_ms:>9.1f} {r.total_ms / total:>6.1%}"
+                f"{r.phase:<34} {r.forward_ms:>8.1f} {r.backward_ms:>8.1f} {r.total_ms:>9.1f}"
+                f" {r.total_ms / total:>6.1%}"
             )
         lines.append(f"{'profiled update':<34} {'':>8} {'':>8} {self.profiled_ms:>9.1f}")
         return "\n".join(lines)
