@@ -84,7 +84,7 @@ bench-learn: $(STAMP)
 clean:
 	rm -rf $(VENV) .pytest_cache bench/out
 
-# Table 1, the learning curves (Figs. 5-7) and Fig. 8 from recipes/table1/ (see README): every cell x
+# Table 1, the learning curves (Figs. 5-7) and Fig. 8 (docs/reproduce.md): every cell x
 # seed through collect -> pretrain -> finetune -> eval, JOBS runs at a time, resumable (start it again
 # after a crash or Ctrl-C). PROFILE=paper: paper-size, for a GPU; PROFILE=smoke: minutes on 2 CPU cores.
 # Outputs in results/$(PROFILE)/. CELLS='pendulum_dual_*' runs a subset.

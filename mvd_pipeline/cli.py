@@ -5,13 +5,11 @@ from __future__ import annotations
 import functools
 import shlex
 import sys
-from datetime import UTC, datetime
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
-from mvd_pipeline import __version__
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.image_size import IMAGE_SIZE
 from mvd_pipeline.signals import interrupted_exit_code, stop_on_sigterm
@@ -83,7 +81,6 @@ def collect(
     quiet: Annotated[bool, typer.Option(help="No progress bar.")] = False,
 ):
     """Record simulator episodes into a LeRobot v3 dataset (appends to an existing one)."""
-    from mvd_pipeline.data.hub import append_provenance
     from mvd_pipeline.stages.collect import CollectConfig
     from mvd_pipeline.stages.collect import collect as run_collect
 
@@ -102,23 +99,9 @@ def collect(
         size=size,
         action_repeat=action_repeat,
         views=views,
+        command=shlex.join(["mvd", *sys.argv[1:]]),
     )
     result = run_collect(cfg, show_progress=not quiet)
-    if result.episodes_added:
-        append_provenance(
-            result.path,
-            {
-                "command": shlex.join(["mvd", *sys.argv[1:]]),
-                "task": task,
-                "policy": policy,
-                "noise": noise,
-                "random_segments": random_segments,
-                "seed": seed,
-                "episodes_added": result.episodes_added,
-                "version": __version__,
-                "date": datetime.now(UTC).isoformat(timespec="seconds"),
-            },
-        )
     typer.echo(
         f"{result.path}: {result.total_episodes} episodes (+{result.episodes_added}), "
         f"{result.frames} new frames at {result.frames_per_second:.1f} frames/s, "
@@ -336,64 +319,23 @@ def evaluate(
     ] = None,
 ):
     """Evaluate a trained agent: mean +- std return, a JSON summary, a video, missing-camera study."""
-    import numpy as np
+    from mvd_pipeline.stages.evaluate import evaluate_study
 
-    from mvd_pipeline.atomic import write_json_atomic
-    from mvd_pipeline.stages.evaluate import baseline_returns
-    from mvd_pipeline.stages.evaluate import evaluate as run_eval
-    from mvd_pipeline.stages.policies import POLICIES
-
-    present = list(views) if views is not None else None
-    baseline_names = [b for b in (baselines or "").split(",") if b]
-    unknown = [b for b in baseline_names if b not in POLICIES]
-    if unknown:
-        raise UserError(f"unknown baseline {unknown[0]!r} in --baselines; known: {', '.join(POLICIES)}")
-    results = [run_eval(run, task, episodes, present, video, episode_steps=episode_steps, device=device, probe=probe)]
-    if drop_each_view:
-        for dropped in results[0].views:
-            keep = [v for v in results[0].views if v != dropped]
-            if keep:
-                results.append(
-                    run_eval(run, task, episodes, keep, None, episode_steps=episode_steps, device=device, probe=probe)
-                )
-    run_dir = run if (Path(run) / "checkpoints").is_dir() else Path(results[0].checkpoint).parents[1]
-    summary = {"task": task, "results": [r.to_dict() for r in results], "baselines": {}}
-    for name in baseline_names:
-        returns = baseline_returns(
-            task,
-            name,
-            episodes,
-            episode_steps=episode_steps,
-            views=results[0].views,
-            action_repeat=results[0].action_repeat,
-        )
-        summary["baselines"][name] = {
-            "returns": returns,
-            "mean": float(np.mean(returns)),
-            "std": float(np.std(returns)),
-        }
-    name = "all" if present is None else "+".join(present)
-    path = write_json_atomic(json_out or Path(run_dir) / "eval" / f"{task}-{name}.json", summary)
-    for r in results:
-        typer.echo(
-            f"{r.method} on {task}, views {','.join(r.present):24s} return {r.mean:8.1f} +- {r.std:6.1f} "
-            f"over {len(r.returns)} episodes"
-        )
-        if r.probe_r2:
-            typer.echo(
-                "  state probe R^2: "
-                + ", ".join(f"{k} {'n/a' if v is None else f'{v:.3f}'}" for k, v in r.probe_r2.items())
-            )
-    for name, b in summary["baselines"].items():
-        typer.echo(
-            f"{name + ' policy':12s} on {task}, same seeds {'':17s} return {b['mean']:8.1f} +- {b['std']:6.1f} "
-            f"over {len(b['returns'])} episodes"
-        )
-    if probe and results[0].probe_r2 is None:
-        typer.echo(f"state probe {results[0].probe_note}")
-    if results[0].video:
-        typer.echo(f"video {results[0].video}")
-    typer.echo(f"summary {path}")
+    study = evaluate_study(
+        run,
+        task,
+        episodes,
+        list(views) if views is not None else None,
+        video,
+        drop_each_view=drop_each_view,
+        baselines=[b for b in (baselines or "").split(",") if b],
+        episode_steps=episode_steps,
+        device=device,
+        probe=probe,
+        json_out=json_out,
+    )
+    for line in study.lines(probe):
+        typer.echo(line)
 
 
 @app.command()

@@ -61,7 +61,7 @@ from mvd_pipeline.data.decode import (
     to_square,
 )
 from mvd_pipeline.data.features import views_of
-from mvd_pipeline.data.location import open_dataset
+from mvd_pipeline.data.hub import open_dataset
 from mvd_pipeline.data.writer import sidecar
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.image_size import IMAGE_SIZE, check_image_size

@@ -13,7 +13,7 @@ from pathlib import Path
 
 from mvd_pipeline.atomic import write_json_atomic
 from mvd_pipeline.data.features import views_of
-from mvd_pipeline.data.location import dataset_path, local_dataset
+from mvd_pipeline.data.location import dataset_path, is_repo_id, local_dataset, local_dataset_at
 from mvd_pipeline.data.writer import check_metadata, is_lerobot_dataset, read_info, sidecar, spool_dir, spooled_files
 from mvd_pipeline.errors import UserError
 
@@ -144,3 +144,25 @@ def pull_dataset(repo_id: str, root: Path | str = "datasets") -> Path:
         raise _network_error(f"pull {repo_id}", e) from e
     os.replace(staging, path)
     return path
+
+
+def open_dataset(spec: str | Path, root: str | Path = "datasets") -> Path:
+    """A LeRobot dataset folder from a local path or a Hub repo id `USER/NAME` (pretrain, probe).
+
+    A path that holds `meta/info.json` is used as it is; otherwise `spec` is taken as a repo id and
+    the dataset is `ROOT/USER/NAME`, pulled from the Hub into it when not present (offline this is
+    the one-line error of `mvd pull`).
+    """
+    path = Path(spec).expanduser()
+    found = local_dataset_at(path, None) or (local_dataset_at(Path(root), spec) if isinstance(spec, str) else None)
+    if found is not None:
+        return found
+    if path.exists():
+        raise UserError(
+            f"{path} is not a LeRobot dataset (no meta/info.json); pass a dataset folder or a Hub repo id USER/NAME"
+        )
+    if not is_repo_id(spec):
+        raise UserError(
+            f"dataset {str(spec)!r} not found: it is neither a folder nor a Hub repo id USER/NAME; check the path"
+        )
+    return pull_dataset(spec, root)

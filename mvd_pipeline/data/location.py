@@ -1,5 +1,5 @@
-"""Where a dataset lives, resolved in one place: LeRobot's home layout `ROOT/USER/NAME`, a folder
-given as it is, or a Hub repo id pulled into the layout."""
+"""Where a dataset lives: LeRobot's home layout `ROOT/USER/NAME`, or a folder given as it is. Storage
+only, no network: `hub.open_dataset` adds the Hub repo id pulled into the layout."""
 
 from __future__ import annotations
 
@@ -28,7 +28,7 @@ def repo_id_of(path: Path) -> str:
     return f"{path.parent.name}/{path.name}"
 
 
-def _local(folder: Path, repo_id: str | None) -> Path | None:
+def local_dataset_at(folder: Path, repo_id: str | None) -> Path | None:
     """`folder` itself if it is a dataset, else `folder/USER/NAME` if that is one."""
     if is_lerobot_dataset(folder):
         return folder
@@ -39,7 +39,7 @@ def _local(folder: Path, repo_id: str | None) -> Path | None:
 
 def local_dataset(root: Path | str, repo_id: str | None = None) -> Path:
     """An existing dataset folder given either itself or a datasets root plus `USER/NAME` (push)."""
-    found = _local(Path(root), repo_id)
+    found = local_dataset_at(Path(root), repo_id)
     if found is None:
         where = Path(root) / repo_id if repo_id else Path(root)
         raise UserError(
@@ -47,27 +47,3 @@ def local_dataset(root: Path | str, repo_id: str | None = None) -> Path:
             "or the datasets root with --repo-id USER/NAME"
         )
     return found
-
-
-def open_dataset(spec: str | Path, root: str | Path = "datasets") -> Path:
-    """A LeRobot dataset folder from a local path or a Hub repo id `USER/NAME` (pretrain, probe).
-
-    A path that holds `meta/info.json` is used as it is; otherwise `spec` is taken as a repo id and
-    the dataset is `ROOT/USER/NAME`, pulled from the Hub into it when not present (offline this is
-    the one-line error of `mvd pull`).
-    """
-    path = Path(spec).expanduser()
-    found = _local(path, None) or (_local(Path(root), spec) if isinstance(spec, str) else None)
-    if found is not None:
-        return found
-    if path.exists():
-        raise UserError(
-            f"{path} is not a LeRobot dataset (no meta/info.json); pass a dataset folder or a Hub repo id USER/NAME"
-        )
-    if not is_repo_id(spec):
-        raise UserError(
-            f"dataset {str(spec)!r} not found: it is neither a folder nor a Hub repo id USER/NAME; check the path"
-        )
-    from mvd_pipeline.data.hub import pull_dataset
-
-    return pull_dataset(spec, root)

@@ -694,7 +694,7 @@ def probe_run(
     from mvd_pipeline.atomic import write_json_atomic
     from mvd_pipeline.data.cache import EpisodeCache
     from mvd_pipeline.data.features import STATE, views_of
-    from mvd_pipeline.data.location import open_dataset
+    from mvd_pipeline.data.hub import open_dataset
     from mvd_pipeline.data.writer import read_info
     from mvd_pipeline.runs.checkpoint import agent_from_checkpoint, load_checkpoint
 

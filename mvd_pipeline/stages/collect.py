@@ -13,10 +13,16 @@ import multiprocessing as mp
 import os
 import shutil
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
+from datetime import UTC, datetime
+from functools import partial
 from pathlib import Path
+from types import SimpleNamespace
 
+from mvd_pipeline import __version__
 from mvd_pipeline.data.episodes import EpisodeRecord
+from mvd_pipeline.data.hub import append_provenance
 from mvd_pipeline.data.location import dataset_path
 from mvd_pipeline.data.writer import (
     BackgroundDatasetWriter,
@@ -53,6 +59,7 @@ class CollectConfig:
     size: int = IMAGE_SIZE
     action_repeat: int | None = None
     views: list[str] | None = None
+    command: str = ""  # the command line that asked for it, for the dataset's provenance log
 
 
 @dataclass
@@ -157,7 +164,22 @@ def collect(cfg: CollectConfig, show_progress: bool = True) -> CollectResult:
         if cfg.workers == 1:
             total, interrupted = _play_into(cfg, path, cfg.repo_id, cfg.episodes, None, report, on_ready)
         else:
-            total, interrupted = _collect_parallel(cfg, path, report, on_ready)
+            total, interrupted = _collect_parallel(cfg, path, report, on_ready, quiet=not show_progress)
+    if returns:  # meta/mvd_provenance.json: how each part of the dataset was made (the dataset card shows it)
+        append_provenance(
+            path,
+            {
+                "command": cfg.command,
+                "task": cfg.task,
+                "policy": cfg.policy,
+                "noise": cfg.noise,
+                "random_segments": cfg.random_segments,
+                "seed": cfg.seed,
+                "episodes_added": len(returns),
+                "version": __version__,
+                "date": datetime.now(UTC).isoformat(timespec="seconds"),
+            },
+        )
     return CollectResult(
         path=path,
         episodes_added=len(returns),
@@ -197,7 +219,27 @@ def _shard_main(cfg: CollectConfig, path: Path, repo_id: str, episodes: int, fir
         queue.put(("error", f"worker failed: {type(e).__name__}: {e}"))
 
 
-def _merge_shards(target: Path, repo_id: str, shards: list[Path]) -> None:
+@contextmanager
+def _lerobot_quiet(quiet: bool):
+    """lerobot's merge draws its own tqdm bars and lets libav print its muxer notes to stderr; under
+    --quiet neither should show. Both are restored afterwards."""
+    if not quiet:
+        yield
+        return
+    import av.logging
+    import lerobot.datasets.aggregate as aggregate
+
+    bars = aggregate.tqdm
+    aggregate.tqdm = SimpleNamespace(tqdm=partial(bars.tqdm, disable=True))
+    av.logging.set_libav_level(av.logging.ERROR)
+    try:
+        yield
+    finally:
+        aggregate.tqdm = bars
+        av.logging.set_libav_level(av.logging.WARNING)
+
+
+def _merge_shards(target: Path, repo_id: str, shards: list[Path], quiet: bool = False) -> None:
     """target := target + shards (in order), swapped in atomically (the lock is held)."""
     from lerobot.datasets.aggregate import aggregate_datasets
 
@@ -205,12 +247,13 @@ def _merge_shards(target: Path, repo_id: str, shards: list[Path]) -> None:
     if not sources or sources == [target]:
         return
     merged = sidecar(target, "new")
-    aggregate_datasets(
-        repo_ids=[f"{repo_id}-part{i}" for i in range(len(sources))],
-        aggr_repo_id=repo_id,
-        roots=sources,
-        aggr_root=merged,
-    )
+    with _lerobot_quiet(quiet):
+        aggregate_datasets(
+            repo_ids=[f"{repo_id}-part{i}" for i in range(len(sources))],
+            aggr_repo_id=repo_id,
+            roots=sources,
+            aggr_root=merged,
+        )
     old = sidecar(target, "old")
     if target.exists():
         os.replace(target, old)  # recovery puts it back if we die before the next line
@@ -219,7 +262,7 @@ def _merge_shards(target: Path, repo_id: str, shards: list[Path]) -> None:
         shutil.rmtree(old)
 
 
-def _collect_parallel(cfg: CollectConfig, path: Path, report, on_ready) -> tuple[int, bool]:
+def _collect_parallel(cfg: CollectConfig, path: Path, report, on_ready, quiet: bool) -> tuple[int, bool]:
     probe = _make_env(cfg)  # to learn the state size for the schema check
     spec = dataset_spec_for_env(cfg.task, probe, path, cfg.repo_id, cfg.video)
     probe.close()
@@ -235,7 +278,7 @@ def _collect_parallel(cfg: CollectConfig, path: Path, report, on_ready) -> tuple
             for shard in shard_paths:
                 if shard.parent.exists():
                     _settle(replace(spec, path=shard))
-            _merge_shards(path, cfg.repo_id, shard_paths)
+            _merge_shards(path, cfg.repo_id, shard_paths, quiet)
             base = max(read_info(path)["total_episodes"], plan["end"])  # never reuse a planned seed
             shutil.rmtree(shard_root)
         counts = [cfg.episodes // cfg.workers + (k < cfg.episodes % cfg.workers) for k in range(cfg.workers)]
@@ -281,7 +324,7 @@ def _collect_parallel(cfg: CollectConfig, path: Path, report, on_ready) -> tuple
             for shard in shard_paths:
                 if shard.parent.exists():
                     _settle(replace(spec, path=shard))
-        _merge_shards(path, cfg.repo_id, shard_paths)
+        _merge_shards(path, cfg.repo_id, shard_paths, quiet)
         shutil.rmtree(shard_root)
         return read_info(path)["total_episodes"], interrupted
     finally:

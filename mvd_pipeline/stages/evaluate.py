@@ -214,3 +214,86 @@ def baseline_returns(
         return [play_episode(env, actor, seed=seed + i).episode_return for i in range(episodes)]
     finally:
         env.close()
+
+
+@dataclass
+class EvalStudy:
+    """`mvd eval`'s whole answer: the agent with the cameras asked for (and with each left out), the
+    reference policies on the same seeds, and where the JSON summary went."""
+
+    task: str
+    results: list[EvalResult]
+    baselines: dict[str, dict]
+    path: Path
+
+    def lines(self, probe: bool = True) -> list[str]:
+        out = []
+        for r in self.results:
+            out.append(
+                f"{r.method} on {self.task}, views {','.join(r.present):24s} return {r.mean:8.1f} +- {r.std:6.1f} "
+                f"over {len(r.returns)} episodes"
+            )
+            if r.probe_r2:
+                out.append(
+                    "  state probe R^2: "
+                    + ", ".join(f"{k} {'n/a' if v is None else f'{v:.3f}'}" for k, v in r.probe_r2.items())
+                )
+        for name, b in self.baselines.items():
+            out.append(
+                f"{name + ' policy':12s} on {self.task}, same seeds {'':17s} return {b['mean']:8.1f} +- "
+                f"{b['std']:6.1f} over {len(b['returns'])} episodes"
+            )
+        first = self.results[0]
+        if probe and first.probe_r2 is None:
+            out.append(f"state probe {first.probe_note}")
+        if first.video:
+            out.append(f"video {first.video}")
+        out.append(f"summary {self.path}")
+        return out
+
+
+def evaluate_study(
+    run: Path,
+    task: str,
+    episodes: int = 10,
+    present: list[str] | None = None,
+    video: Path | None = None,
+    drop_each_view: bool = False,
+    baselines: list[str] = (),
+    episode_steps: int | None = None,
+    device: str = "cpu",
+    probe: bool = True,
+    json_out: Path | None = None,
+) -> EvalStudy:
+    """`mvd eval`: `evaluate` with the cameras in `present` (None: all), then with each camera left out
+    (`drop_each_view`), and the `baselines` policies on the same seeds; the summary is written
+    atomically to `json_out` (default RUN/eval/TASK-VIEWS.json)."""
+    from mvd_pipeline.atomic import write_json_atomic
+    from mvd_pipeline.stages.policies import POLICIES
+
+    unknown = [b for b in baselines if b not in POLICIES]
+    if unknown:
+        raise UserError(f"unknown baseline {unknown[0]!r} in --baselines; known: {', '.join(POLICIES)}")
+    settings = dict(episode_steps=episode_steps, device=device, probe=probe)
+    results = [evaluate(run, task, episodes, present, video, **settings)]
+    if drop_each_view:
+        for dropped in results[0].views:
+            keep = [v for v in results[0].views if v != dropped]
+            if keep:
+                results.append(evaluate(run, task, episodes, keep, None, **settings))
+    reference = {}
+    for name in baselines:
+        returns = baseline_returns(
+            task,
+            name,
+            episodes,
+            episode_steps=episode_steps,
+            views=results[0].views,
+            action_repeat=results[0].action_repeat,
+        )
+        reference[name] = {"returns": returns, "mean": float(np.mean(returns)), "std": float(np.std(returns))}
+    summary = {"task": task, "results": [r.to_dict() for r in results], "baselines": reference}
+    run_dir = run if (Path(run) / "checkpoints").is_dir() else Path(results[0].checkpoint).parents[1]
+    views = "all" if present is None else "+".join(present)
+    path = write_json_atomic(json_out or Path(run_dir) / "eval" / f"{task}-{views}.json", summary)
+    return EvalStudy(task, results, reference, path)

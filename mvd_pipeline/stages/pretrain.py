@@ -153,7 +153,7 @@ def _pretrain(
     dataset: str | Path, recipe: Recipe, out: Path, resume: bool, root: Path, show_progress: bool
 ) -> PretrainResult:
     from mvd_pipeline.data.cache import EpisodeCache, dataset_image_size, split_episodes
-    from mvd_pipeline.data.location import open_dataset
+    from mvd_pipeline.data.hub import open_dataset
     from mvd_pipeline.data.sampler import SequenceSampler
     from mvd_pipeline.models import Learner, build_agent, get_method
     from mvd_pipeline.models.methods import min_views

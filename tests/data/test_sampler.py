@@ -26,7 +26,7 @@ import mvd_pipeline.data.cache as cache_mod
 from mvd_pipeline.data.cache import EpisodeCache, split_episodes
 from mvd_pipeline.data.episodes import EpisodeRecord
 from mvd_pipeline.data.features import dataset_features, image_key
-from mvd_pipeline.data.location import open_dataset
+from mvd_pipeline.data.hub import open_dataset
 from mvd_pipeline.data.sampler import SequenceSampler, time_one_batch
 from mvd_pipeline.errors import UserError
 

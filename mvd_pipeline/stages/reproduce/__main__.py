@@ -1,7 +1,7 @@
 """`mvd reproduce --profile smoke --jobs 2 [--cells 'pendulum_dual_*' ...]`
 (also `python -m mvd_pipeline.stages.reproduce`).
 
-Runs every Table 1 cell (recipes/table1/*.toml) under a profile (recipes/table1/profiles/*.toml) and
+Runs every Table 1 cell (stages/reproduce/cells.py) under a profile (recipes/table1/profiles/*.toml) and
 writes results/<profile>/{table1.md, table1.tex, curves_<task>.png, reconstruction_<task>.png,
 summary.json}. Start it again after a crash, a kill or Ctrl-C: finished runs are skipped and the
 others continue from their checkpoints. Exit 0: every run finished; 1: some run failed (see
