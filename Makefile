@@ -32,10 +32,10 @@ $(STAMP): pyproject.toml scripts/find_python.sh scripts/install_system_deps.sh
 	touch $(STAMP)
 
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q --durations=15
 
 test-fast: $(STAMP)
-	$(PY) -m pytest -q -m "not slow"
+	$(PY) -m pytest -q -m "not slow" --durations=15
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

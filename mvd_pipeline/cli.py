@@ -55,7 +55,7 @@ def collect(
         str,
         typer.Option(
             help="Behaviour policy: random, expert (scripted, from the simulator's "
-            "state), or a run/checkpoint folder (its actor, sampling)."
+            "state), or a run/checkpoint folder or Hub model USER/NAME or USER/NAME@REVISION (its actor, sampling)."
         ),
     ] = "random",
     noise: Annotated[
@@ -115,14 +115,41 @@ def collect(
 @app.command()
 @_one_line_errors
 def push(
-    root: Annotated[Path, typer.Argument(help="The dataset folder, or the datasets root with --repo-id.")],
-    repo_id: Annotated[str, typer.Option(help="Hub dataset id USER/NAME.")],
+    root: Annotated[
+        Path, typer.Argument(help="A run folder (or one checkpoint), or a dataset folder (or the datasets root).")
+    ],
+    repo_id: Annotated[
+        str, typer.Option(help="Hub repo id USER/NAME: a model repository for a run, a dataset one for a dataset.")
+    ],
     private: Annotated[bool, typer.Option(help="Create a private repository.")] = False,
+    checkpoint: Annotated[
+        str | None, typer.Option(help="Run only: the checkpoint to push, step-N (default: the newest).")
+    ] = None,
+    dry_run: Annotated[
+        Path | None,
+        typer.Option(metavar="DIR", help="Run only: write the exact folder it would upload into DIR; upload nothing."),
+    ] = None,
+    with_optimizer: Annotated[
+        bool, typer.Option(help="Run only: include the optimiser state (training.safetensors) for exact resumption.")
+    ] = False,
+    license: Annotated[
+        str | None, typer.Option(help="Run only: the model card's license (default: apache-2.0).")
+    ] = None,
 ):
-    """Push a local dataset to the Hugging Face Hub (lerobot's push_to_hub, with a dataset card)."""
-    from mvd_pipeline.data.hub import push_dataset
+    """Push a run to the Hub as a model repository with a model card, or a dataset (lerobot's push_to_hub)."""
+    from mvd_pipeline.runs.hub import push as run_push
 
-    typer.echo(push_dataset(root, repo_id, private=private))
+    typer.echo(
+        run_push(
+            root,
+            repo_id,
+            private=private,
+            checkpoint=checkpoint,
+            dry_run=dry_run,
+            with_optimizer=with_optimizer,
+            license=license,
+        )
+    )
 
 
 @app.command()
@@ -143,7 +170,7 @@ def _recipe(
     overrides: list[str],
     resume_run: Path | None = None,
     override: bool = False,
-    start_from: Path | None = None,
+    start_from: str | None = None,
     **flags,
 ):
     """The recipe file, then --set overrides, then the dedicated flags (the most specific wins). A resumed
@@ -160,7 +187,7 @@ def _recipe(
     # Without --recipe, a run's own recipe is the base: the resumed run's, or the one finetune starts from.
     own = stored
     if own is None and start_from is not None and recipe is None:
-        own = stored_recipe(start_from)
+        own = stored_recipe(start_from, hub=True)
     if recipe is None and own is not None:
         loaded = load_recipe(None, overrides, base=Recipe.from_dict(own), settings=settings)
     else:
@@ -176,6 +203,20 @@ def _views_option(help: str):
     from mvd_pipeline.views import parse_views
 
     return Annotated[object, typer.Option(parser=parse_views, metavar="A,B", help=help)]
+
+
+RunArgument = Annotated[
+    str,
+    typer.Argument(
+        help="A run folder (its newest checkpoint), a checkpoint folder, or a Hub model USER/NAME or "
+        "USER/NAME@REVISION (fetched into the Hugging Face cache; offline, a cached one loads)."
+    ),
+]
+
+
+def _command() -> str:
+    """The command line as typed, stored with a run's checkpoints (the model card's "how it was made")."""
+    return shlex.join(["mvd", *sys.argv[1:]])
 
 
 RecipeOption = Annotated[
@@ -229,7 +270,7 @@ def pretrain(
         override,
         **{"train.steps": steps, "train.device": device, "train.seed": seed, "train.views": views},
     )
-    result = run_pretrain(dataset, loaded, out, resume=resume, root=root, show_progress=not quiet)
+    result = run_pretrain(dataset, loaded, out, resume=resume, root=root, show_progress=not quiet, command=_command())
     typer.echo(f"run {result.run_dir}: step {result.step}, checkpoint {result.checkpoint}")
     typer.echo(f"metrics {result.metrics}" + (f", pictures {result.pictures[-1]}" if result.pictures else ""))
     if result.interrupted:
@@ -244,7 +285,12 @@ def finetune(
     dataset: Annotated[Path, typer.Option(help="Dataset folder ROOT/USER/NAME that fresh episodes are appended to.")],
     out: Annotated[Path, typer.Option(help="Run folder for checkpoints and metrics.")],
     from_run: Annotated[
-        Path | None, typer.Option("--from", help="A pretrained run (or checkpoint) to start from.")
+        str | None,
+        typer.Option(
+            "--from",
+            help="A pretrained run (or checkpoint) folder, or a Hub model USER/NAME or USER/NAME@REVISION, "
+            "to start from.",
+        ),
     ] = None,
     from_scratch: Annotated[
         bool, typer.Option(help="Start from a fresh model (needs --method or the recipe's).")
@@ -278,7 +324,15 @@ def finetune(
         },
     )
     result = run_finetune(
-        task, out, loaded, dataset, from_run=from_run, from_scratch=from_scratch, resume=resume, show_progress=not quiet
+        task,
+        out,
+        loaded,
+        dataset,
+        from_run=from_run,
+        from_scratch=from_scratch,
+        resume=resume,
+        show_progress=not quiet,
+        command=_command(),
     )
     typer.echo(
         f"run {result.run_dir}: {result.env_steps} env steps, {result.episodes} episodes appended to "
@@ -295,7 +349,7 @@ def finetune(
 @app.command(name="eval")
 @_one_line_errors
 def evaluate(
-    run: Annotated[Path, typer.Argument(help="A run folder (its newest checkpoint) or a checkpoint folder.")],
+    run: RunArgument,
     task: Annotated[str, typer.Option(help="Task to evaluate on.")],
     episodes: Annotated[int, typer.Option(help="Evaluation episodes (deterministic actor).")] = 10,
     views: _views_option("Cameras the agent may use (a subset of the model's).") = None,
@@ -341,7 +395,7 @@ def evaluate(
 @app.command()
 @_one_line_errors
 def probe(
-    run: Annotated[Path, typer.Argument(help="A run folder (its newest checkpoint) or a checkpoint folder.")],
+    run: RunArgument,
     dataset: Annotated[str, typer.Option(help="Dataset folder or Hub repo id USER/NAME with observation.state.")],
     episodes: Annotated[
         int | None,
@@ -387,7 +441,7 @@ def probe(
 @app.command()
 @_one_line_errors
 def diagnose(
-    run: Annotated[Path, typer.Argument(help="A run folder (its newest checkpoint) or a checkpoint folder.")],
+    run: RunArgument,
     task: Annotated[str, typer.Option(help="Task to play, e.g. reacher_blind.")],
     what: Annotated[
         str,

@@ -38,7 +38,7 @@ def dataset_card_text(path: Path) -> str:
     views = views_of(info["features"])
     shape = info["features"][f"observation.images.{views[0]}"]["shape"] if views else None
     lines = [
-        "Multi-view episodes recorded with [mvd-pipeline](https://github.com/) for Multi-View Dreaming.",
+        "Multi-view episodes recorded with mvd-pipeline, a LeRobot-native pipeline for Multi-View Dreaming.",
         "",
         f"- **Task:** {'; '.join(tasks) if tasks else 'unknown'}",
         f"- **Views:** {', '.join(views)} ({shape[0]}x{shape[1]} RGB)" if shape else "- **Views:** none",

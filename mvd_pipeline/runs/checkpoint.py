@@ -132,10 +132,11 @@ def run_folder_lock(run_dir: Path):
         handle.close()
 
 
-def stored_recipe(run: Path) -> dict | None:
+def stored_recipe(run: Path | str, hub: bool = False) -> dict | None:
     """The recipe (`Recipe.to_dict()`) stored with a checkpoint, or with a run's newest one; None for a
-    run before its first checkpoint."""
-    newest = _find_checkpoint(Path(run))
+    run before its first checkpoint. `hub`: `run` may also be a Hub model USER/NAME[@revision] (finetune
+    --from; a resumed --out is always local)."""
+    newest = _find_checkpoint(_local(run) if hub else Path(run))
     if newest is None:
         return None
     state = _read_state(newest)  # the weights are not needed to read the recipe
@@ -164,14 +165,25 @@ def _find_checkpoint(path: Path) -> Path | None:
     return path if (path / "state.json").is_file() else latest_checkpoint(path)
 
 
+def _local(spec: Path | str) -> Path:
+    """`spec` as a local folder: itself when it exists, else a Hub model `USER/NAME[@revision]` fetched into
+    huggingface_hub's cache (`runs.hub.resolve_run`, the one resolver)."""
+    if Path(spec).expanduser().exists():
+        return Path(spec).expanduser()
+    from mvd_pipeline.runs.hub import resolve_run
+
+    return resolve_run(spec)
+
+
 def resolve_checkpoint(path: Path | str) -> Path:
-    """A checkpoint folder, or a run folder (its newest checkpoint)."""
-    path = Path(path)
+    """A checkpoint folder, a run folder (its newest checkpoint), a model repository folder, or a Hub model
+    `USER/NAME[@revision]` (`runs.hub.resolve_run`)."""
+    path = _local(path)
     newest = _find_checkpoint(path)
     if newest is None:
         raise UserError(
             f"{path} is not an mvd checkpoint or run (no checkpoints/step-*/state.json); "
-            "pass a run folder written by `mvd pretrain` or `mvd finetune`"
+            "pass a run folder written by `mvd pretrain` or `mvd finetune`, or a Hub model USER/NAME[@revision]"
         )
     return newest
 
@@ -192,7 +204,9 @@ def load_checkpoint(path: Path | str) -> Checkpoint:
     state = _read_state(path)
     try:
         model = load_file(path / "model.safetensors")
-        training = load_file(path / "training.safetensors")
+        # A model pushed without its optimiser state (`mvd push`) has none: state.json says so ("optimizers": {}).
+        has_training = (path / "training.safetensors").exists() or state.get("optimizers") != {}
+        training = load_file(path / "training.safetensors") if has_training else {}
     except Exception as e:  # noqa: BLE001 - a corrupt file is bad input, one line
         raise UserError(f"checkpoint {path} is corrupt ({type(e).__name__}: {e}); use an older one") from None
     return Checkpoint(path=path, state=state, model=model, training=training)
@@ -231,7 +245,8 @@ def restore_learner(learner, checkpoint: Checkpoint) -> None:
             opt.load_state_dict(_join_optimizer(checkpoint.state["optimizers"][name], checkpoint.training))
             for group, own in zip(opt.param_groups, settings):
                 group.update(own)
-    torch.set_rng_state(checkpoint.training["rng/torch"])
+    if "rng/torch" in checkpoint.training:  # a model pushed without its optimiser state keeps the caller's RNG
+        torch.set_rng_state(checkpoint.training["rng/torch"])
 
 
 def agent_from_checkpoint(checkpoint: Checkpoint, device: str = "cpu"):
@@ -246,5 +261,25 @@ def agent_from_checkpoint(checkpoint: Checkpoint, device: str = "cpu"):
     agent = build_agent(
         description["method"], description["num_views"], description["action_dim"], description["image_size"], config
     )
-    agent.load_state_dict(checkpoint.model)
+    try:
+        agent.load_state_dict(checkpoint.model)
+    except RuntimeError as e:  # weights that do not fit their description: a damaged or foreign checkpoint
+        cause = str(e).splitlines()[1].strip() if len(str(e).splitlines()) > 1 else str(e)
+        raise UserError(
+            f"checkpoint {checkpoint.path}: its weights do not fit the model it describes ({cause})"
+        ) from None
     return agent
+
+
+def check_model_task(checkpoint: Checkpoint, task: str, fix: str = "use the task the model was trained for") -> None:
+    """Before any simulator starts: the task has every camera of the model and its action size."""
+    from mvd_pipeline.envs import get_task_spec
+    from mvd_pipeline.views import check_views
+
+    spec = get_task_spec(task)
+    check_views(list(checkpoint.state["dataset"]["views"]), spec.views, f"task {task!r}", fix)
+    if checkpoint.agent_description["action_dim"] != spec.action_dim:
+        raise UserError(
+            f"the model at {checkpoint.path} acts in {checkpoint.agent_description['action_dim']} dimensions, "
+            f"task {task!r} in {spec.action_dim}: {fix}"
+        )

@@ -679,7 +679,7 @@ def _limit(fit: list[int], score: list[int], episodes: int | None) -> tuple[list
 
 
 def probe_run(
-    run: Path,
+    run: str | Path,
     dataset: str | Path,
     root: Path = Path("datasets"),
     episodes: int | None = None,
@@ -697,11 +697,12 @@ def probe_run(
     from mvd_pipeline.data.hub import open_dataset
     from mvd_pipeline.data.writer import read_info
     from mvd_pipeline.runs.checkpoint import agent_from_checkpoint, load_checkpoint
+    from mvd_pipeline.runs.hub import results_dir
 
     check_features(features, "--features")  # before anything is loaded
     if episodes is not None and episodes < MIN_EPISODES:
         raise UserError(f"--episodes must be at least {MIN_EPISODES} (fit on some, score on others), not {episodes}")
-    checkpoint = load_checkpoint(run)
+    checkpoint = load_checkpoint(run)  # a run, checkpoint or model folder, or a Hub model USER/NAME[@revision]
     description = checkpoint.agent_description
     views = list(checkpoint.state["dataset"]["views"])
     path = open_dataset(dataset, root)
@@ -728,7 +729,7 @@ def probe_run(
     fit, score, source = choose_split(checkpoint.state, path, total)
     fit, score = _limit(fit, score, episodes)
     groups = dataset_state_groups(info)
-    run_dir = checkpoint.path.parents[1]
+    run_dir = results_dir(run, checkpoint.path)  # a Hub model's: runs/hub/USER/NAME, never the HF cache
     json_path = Path(json_out) if json_out else run_dir / "probe" / f"{path.name}.json"
     plot_path = Path(plot_out) if plot_out else run_dir / "probe" / f"{path.name}.png"
     for target in (json_path, plot_path):

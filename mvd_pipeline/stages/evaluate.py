@@ -16,7 +16,13 @@ import numpy as np
 from mvd_pipeline.atomic import replacing
 from mvd_pipeline.envs import get_task_spec, make_env
 from mvd_pipeline.errors import UserError
-from mvd_pipeline.runs.checkpoint import agent_from_checkpoint, env_settings, load_checkpoint
+from mvd_pipeline.runs.checkpoint import (
+    agent_from_checkpoint,
+    check_model_task,
+    env_settings,
+    load_checkpoint,
+    resolve_checkpoint,
+)
 from mvd_pipeline.stages.agent_policy import AgentPolicy
 from mvd_pipeline.stages.rollout import play_episode
 from mvd_pipeline.views import check_views
@@ -94,7 +100,8 @@ def evaluate_agent(
     action_repeat: int | None = None,
     probe_data: list | None = None,
 ) -> tuple[list[float], str | None]:
-    """Deterministic-actor returns over `episodes`; optionally a video of the first episode.
+    """Deterministic-actor returns over `episodes` (episode i on seed `seed + i`, its posterior samples
+    too); optionally a video of the first episode.
 
     probe_data: a list that gets (features (L, F), true states (L, S)) of every episode appended (the
     policy's filtered (h, z) per step and `StepResult.state`), for the linear state probe."""
@@ -114,7 +121,7 @@ def evaluate_agent(
         )
         returns, video_path = [], None
         for i in range(episodes):
-            episode = play_episode(env, policy, seed=seed + i)
+            episode = _play_seeded(env, policy, agent, seed + i)
             returns.append(episode.episode_return)
             if probe_data is not None:
                 probe_data.append((np.stack(policy.features), np.asarray(episode.state, np.float32)))
@@ -129,8 +136,20 @@ def evaluate_agent(
         env.close()
 
 
+def _play_seeded(env, policy, agent, seed: int):
+    """One episode whose posterior samples come from torch seeded with the episode seed, so an evaluation
+    is a pure function of the model and the seeds (the same returns in any process, from a run folder
+    or a Hub model); the caller's RNG (a finetune's) is left as it was."""
+    import torch
+
+    cuda = [agent.device.index or 0] if agent.device.type == "cuda" else []
+    with torch.random.fork_rng(devices=cuda):
+        torch.manual_seed(seed)
+        return play_episode(env, policy, seed=seed)
+
+
 def evaluate(
-    run: Path,
+    run: str | Path,
     task: str,
     episodes: int = 10,
     present: list[str] | None = None,
@@ -144,9 +163,9 @@ def evaluate(
     (`probe_state`); needs 2+ episodes, else skipped with a note."""
     if episodes < 1:
         raise UserError(f"--episodes must be at least 1, not {episodes}")
-    checkpoint = load_checkpoint(run)
+    checkpoint = load_checkpoint(run)  # a run, checkpoint or model folder, or a Hub model USER/NAME[@revision]
     views = list(checkpoint.state["dataset"]["views"])
-    check_task_views(task, views)
+    check_model_task(checkpoint, task, "evaluate on the task the model was trained for")
     if present is not None:
         present = list(check_views(present, views, "the model", "--views names a subset of them"))
     agent = agent_from_checkpoint(checkpoint, device)
@@ -253,7 +272,7 @@ class EvalStudy:
 
 
 def evaluate_study(
-    run: Path,
+    run: str | Path,
     task: str,
     episodes: int = 10,
     present: list[str] | None = None,
@@ -267,20 +286,22 @@ def evaluate_study(
 ) -> EvalStudy:
     """`mvd eval`: `evaluate` with the cameras in `present` (None: all), then with each camera left out
     (`drop_each_view`), and the `baselines` policies on the same seeds; the summary is written
-    atomically to `json_out` (default RUN/eval/TASK-VIEWS.json)."""
+    atomically to `json_out` (default RUN/eval/TASK-VIEWS.json; for a Hub model runs/hub/USER/NAME/eval/)."""
     from mvd_pipeline.atomic import write_json_atomic
+    from mvd_pipeline.runs.hub import results_dir
     from mvd_pipeline.stages.policies import POLICIES
 
     unknown = [b for b in baselines if b not in POLICIES]
     if unknown:
         raise UserError(f"unknown baseline {unknown[0]!r} in --baselines; known: {', '.join(POLICIES)}")
     settings = dict(episode_steps=episode_steps, device=device, probe=probe)
-    results = [evaluate(run, task, episodes, present, video, **settings)]
+    checkpoint = resolve_checkpoint(run)  # once: every evaluation below reads the same files
+    results = [evaluate(checkpoint, task, episodes, present, video, **settings)]
     if drop_each_view:
         for dropped in results[0].views:
             keep = [v for v in results[0].views if v != dropped]
             if keep:
-                results.append(evaluate(run, task, episodes, keep, None, **settings))
+                results.append(evaluate(checkpoint, task, episodes, keep, None, **settings))
     reference = {}
     for name in baselines:
         returns = baseline_returns(
@@ -293,7 +314,6 @@ def evaluate_study(
         )
         reference[name] = {"returns": returns, "mean": float(np.mean(returns)), "std": float(np.std(returns))}
     summary = {"task": task, "results": [r.to_dict() for r in results], "baselines": reference}
-    run_dir = run if (Path(run) / "checkpoints").is_dir() else Path(results[0].checkpoint).parents[1]
     views = "all" if present is None else "+".join(present)
-    path = write_json_atomic(json_out or Path(run_dir) / "eval" / f"{task}-{views}.json", summary)
+    path = write_json_atomic(json_out or results_dir(run, checkpoint) / "eval" / f"{task}-{views}.json", summary)
     return EvalStudy(task, results, reference, path)

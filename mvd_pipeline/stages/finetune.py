@@ -75,15 +75,15 @@ def _start(
     task: str,
     out: Path,
     recipe: Recipe,
-    from_run: Path | None,
+    from_run: str | Path | None,
     from_scratch: bool,
     resume: bool,
     device: torch.device,
     dataset: Path,
 ):
-    """(learner, views, counters, action repeat) from a resumed finetune run, a pretrained run, or scratch.
-    A fresh model is built at the dataset's image size (the paper's 64 for a new dataset); the action
-    repeat is the source run's (None: the task's own)."""
+    """(learner, views, counters, action repeat, commands) from a resumed finetune run, a pretrained run, or
+    scratch. A fresh model is built at the dataset's image size (the paper's 64 for a new dataset); the action
+    repeat is the source run's (None: the task's own); commands: those that made the source."""
     from mvd_pipeline.data.cache import dataset_image_size
     from mvd_pipeline.models import Learner, build_agent
 
@@ -107,7 +107,7 @@ def _start(
             dataset_image_size(dataset, views) if is_lerobot_dataset(dataset) else IMAGE_SIZE,
             dataclasses.replace(recipe.agent, device=str(device)),
         )
-        return Learner(agent), views, {"env_steps": 0, "episodes": 0, "updates": 0}, None
+        return Learner(agent), views, {"env_steps": 0, "episodes": 0, "updates": 0}, None, []
     views = list(source.state["dataset"]["views"])
     check_task_views(task, views)
     if source.agent_description["action_dim"] != get_task_spec(task).action_dim:
@@ -137,7 +137,8 @@ def _start(
     learner = Learner(agent)
     restore_learner(learner, source)
     counters = source.state.get("counters", {"env_steps": 0, "episodes": 0, "updates": source.step})
-    return learner, views, dict(counters), env_settings(source, task)["action_repeat"]
+    commands = list(source.state.get("commands", []))
+    return learner, views, dict(counters), env_settings(source, task)["action_repeat"], commands
 
 
 def finetune(
@@ -145,14 +146,17 @@ def finetune(
     out: Path,
     recipe: Recipe,
     dataset: Path,
-    from_run: Path | None = None,
+    from_run: str | Path | None = None,
     from_scratch: bool = False,
     resume: bool = False,
     show_progress: bool = True,
+    command: str | None = None,
 ) -> FinetuneResult:
-    """Act in `task`, append episodes to `dataset`, train; into the run folder `out` (held locked)."""
+    """Act in `task`, append episodes to `dataset`, train; into the run folder `out` (held locked). `from_run`:
+    a run or checkpoint folder, or a Hub model USER/NAME[@revision]. `command`: the command line, stored with
+    the checkpoints after those that made the source run."""
     with run_folder_lock(Path(out)):
-        return _finetune(task, Path(out), recipe, dataset, from_run, from_scratch, resume, show_progress)
+        return _finetune(task, Path(out), recipe, dataset, from_run, from_scratch, resume, show_progress, command)
 
 
 def _finetune(
@@ -160,10 +164,11 @@ def _finetune(
     out: Path,
     recipe: Recipe,
     dataset: Path,
-    from_run: Path | None,
+    from_run: str | Path | None,
     from_scratch: bool,
     resume: bool,
     show_progress: bool,
+    command: str | None = None,
 ) -> FinetuneResult:
     from mvd_pipeline.data.cache import EpisodeCache
     from mvd_pipeline.data.sampler import SequenceSampler
@@ -178,9 +183,10 @@ def _finetune(
     if is_lerobot_dataset(dataset):
         check_metadata(dataset)  # before any model or simulator starts
     device = resolve_device(train.device)
-    if from_scratch or resume:
-        torch.manual_seed(train.seed)
-    learner, views, counters, action_repeat = _start(task, out, recipe, from_run, from_scratch, resume, device, dataset)
+    torch.manual_seed(train.seed)  # a source checkpoint's RNG replaces it (one pushed without it keeps this)
+    learner, views, counters, action_repeat, commands = _start(
+        task, out, recipe, from_run, from_scratch, resume, device, dataset
+    )
     agent = learner.agent
     # The recipe stored with the checkpoints holds the model actually trained (a --from run's own), so a
     # resume rebuilds exactly that one.
@@ -247,6 +253,7 @@ def _finetune(
                 "image_size": agent.image_size,
                 "action_dim": agent.action_dim,
             },
+            "commands": commands + [command] * bool(command),
         }
         next_eval = (counters["env_steps"] // ft.eval_every + 1) * ft.eval_every
         next_checkpoint = (counters["env_steps"] // ft.checkpoint_every + 1) * ft.checkpoint_every

@@ -6,7 +6,8 @@ function of its seed) and maps the latest observation to an action in the env's 
 `make_policy(name, env, noise)` builds one from a name, like lerobot's policy factory:
 - `random`: uniform actions (the paper's prefill data);
 - `expert`: the task's scripted controller (`envs/experts.py`, reads the simulator's state);
-- a run or checkpoint folder: that trained agent's actor, sampling (as in finetuning).
+- a run or checkpoint folder, or a Hub model USER/NAME[@revision]: that trained agent's actor, sampling
+  (as in finetuning).
 `noise` adds N(0, noise) to every action, clipped to the bounds, from a generator seeded by the
 episode seed. `random_segments` (expert only) plays that share of each episode's SEGMENT_STEPS-step
 segments with one held random action instead, so the expert keeps leaving the goal and reaching it again.
@@ -141,15 +142,19 @@ def check_policy(
         )
     if name in POLICIES:
         return None
-    if not Path(name).exists():
+    from mvd_pipeline.runs.hub import parse_model_spec
+
+    if not Path(name).exists() and parse_model_spec(name) is None:
         raise UserError(
             f"unknown policy {name!r} (not a policy name, and no such folder); use one of: "
-            f"{', '.join(sorted(POLICIES))}, or a run or checkpoint folder of `mvd pretrain`/`finetune`"
+            f"{', '.join(sorted(POLICIES))}, a run or checkpoint folder of `mvd pretrain`/`finetune`, "
+            "or a Hub model USER/NAME[@revision]"
         )
     from mvd_pipeline.envs import get_task_spec
     from mvd_pipeline.runs.checkpoint import load_checkpoint
 
-    checkpoint = load_checkpoint(name)  # a folder that is no checkpoint is a one-line error there
+    # a folder that is no checkpoint, or a Hub model that cannot be had, is a one-line error there
+    checkpoint = load_checkpoint(name)
     agent = checkpoint.agent_description
     model_views = list(checkpoint.state["dataset"]["views"])
     spec = get_task_spec(task)

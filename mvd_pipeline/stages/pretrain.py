@@ -143,14 +143,16 @@ def pretrain(
     resume: bool = False,
     root: Path = Path("datasets"),
     show_progress: bool = True,
+    command: str | None = None,
 ) -> PretrainResult:
-    """Train `recipe` on `dataset` into the run folder `out` (held locked for the whole run)."""
+    """Train `recipe` on `dataset` into the run folder `out` (held locked for the whole run). `command`: the
+    command line, stored with the checkpoints after those of the run's earlier sessions (a model card's)."""
     with run_folder_lock(Path(out)):
-        return _pretrain(dataset, recipe, Path(out), resume, root, show_progress)
+        return _pretrain(dataset, recipe, Path(out), resume, root, show_progress, command)
 
 
 def _pretrain(
-    dataset: str | Path, recipe: Recipe, out: Path, resume: bool, root: Path, show_progress: bool
+    dataset: str | Path, recipe: Recipe, out: Path, resume: bool, root: Path, show_progress: bool, command: str | None
 ) -> PretrainResult:
     from mvd_pipeline.data.cache import EpisodeCache, dataset_image_size, split_episodes
     from mvd_pipeline.data.hub import open_dataset
@@ -234,6 +236,8 @@ def _pretrain(
             "frames": cache.num_frames,
             "held_out": list(held_out),
         },
+        "commands": (checkpoint.state.get("commands", []) if checkpoint is not None else [])
+        + [command] * bool(command),
     }
     # The linear state probe in the held-out metrics (None: no state in the dataset, nothing held out, or off).
     probe = PretrainProbe.create(cache, path, train_episodes, held_out, train.probe_episodes) if dist.main else None
