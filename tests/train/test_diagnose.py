@@ -6,6 +6,7 @@ reports can be computed here independently: the real rewards by replaying the sa
 fresh environment, the model's by arithmetic.
 """
 
+import dataclasses
 import json
 import re
 import shutil
@@ -38,18 +39,16 @@ def _set_last_layer(model: dict, prefix: str, bias: float) -> None:
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory) -> tuple[Path, Path, Path]:
     from mvd_pipeline.config import load_recipe
-    from mvd_pipeline.data.hub import append_provenance
     from mvd_pipeline.stages.collect import CollectConfig, collect
     from mvd_pipeline.stages.pretrain import pretrain
 
     root = tmp_path_factory.mktemp("diagnose")
     config = CollectConfig(
-        task=TASK, episodes=3, repo_id="t/reach", root=root, episode_steps=16, video=False, size=SIZE, policy="expert"
+        task=TASK, episodes=2, repo_id="t/reach", root=root, episode_steps=16, video=False, size=SIZE, policy="expert"
     )
     dataset = collect(config, show_progress=False).path
-    # the provenance `mvd collect` writes: here it labels the last episode random, to see the labels travel
-    append_provenance(dataset, {"policy": "expert", "episodes_added": 2})
-    append_provenance(dataset, {"policy": "random", "episodes_added": 1})
+    # a third episode by another policy: the provenance each collection writes labels the episodes
+    collect(dataclasses.replace(config, episodes=1, policy="random"), show_progress=False)
     recipe = load_recipe("smoke", ["train.steps=2", "train.device='cpu'", "train.seq_len=8", "train.eval_every=2"])
     pretrain(dataset, recipe, root / "run", show_progress=False)
     still = root / "still"
