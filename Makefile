@@ -16,7 +16,7 @@ DEMO_REPO ?= local/demo_reacher_blind
 help:
 	@echo "make demo    - set up, then collect -> pretrain -> finetune -> eval on a small two-camera default"
 	@echo "make test    - set up, then run the test suite"
-	@echo "make test-fast - the suite without the slow end-to-end tests (the inner loop, ~3.5 min; it keeps the six-method learning test)"
+	@echo "make test-fast - the suite without the tests marked slow (the inner loop, about 2 min; it keeps the six-method learning test)"
 	@echo "make lint    - ruff lint and format check"
 	@echo "make collect TASK=pendulum_dual EPISODES=10 REPO=local/NAME - collect a dataset"
 	@echo "make bench   - benchmarks (print figures)"

@@ -429,7 +429,7 @@ def main() -> None:
                     f"{60 * s['minutes'] / max(1, c.get('updates', 0)):8.2f}"
                 )
 
-    from mvd_pipeline.runs.probe import CV_FOLDS
+    from mvd_pipeline.runs.ridge import CV_FOLDS
 
     print(
         "\nprobe R^2 of the true state (ridge on the filtered latent; pretrain: fit on its training episodes, "

@@ -421,7 +421,7 @@ def probe(
     ] = "state",
 ):
     """Linear probe of the true state from the model's filtered latent, all cameras and each alone."""
-    from mvd_pipeline.runs.probe import probe_run
+    from mvd_pipeline.stages.probe import probe_run
 
     report = probe_run(
         run,

@@ -15,7 +15,8 @@ from pathlib import Path
 import pytest
 from conftest import REPO, one_line_error
 
-from mvd_pipeline.data.writer import read_info, spool_dir, spooled_files
+from mvd_pipeline.data.metadata import read_info, spool_dir
+from mvd_pipeline.data.writer import spooled_files
 from mvd_pipeline.runs.checkpoint import list_checkpoints, load_checkpoint
 from mvd_pipeline.stages.collect import CollectConfig, collect
 

@@ -62,7 +62,7 @@ from mvd_pipeline.data.decode import (
 )
 from mvd_pipeline.data.features import views_of
 from mvd_pipeline.data.hub import open_dataset
-from mvd_pipeline.data.writer import sidecar
+from mvd_pipeline.data.metadata import sidecar
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.image_size import IMAGE_SIZE, check_image_size
 

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from mvd_pipeline.data.features import ACTION, DONE, REWARD, TRUNCATED, image_key, views_of
-from mvd_pipeline.data.writer import check_metadata, is_lerobot_dataset, read_info
+from mvd_pipeline.data.metadata import check_metadata, is_lerobot_dataset, read_info
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.image_size import IMAGE_SIZE, MIN_IMAGE_SIZE, model_image_size
 from mvd_pipeline.views import check_views

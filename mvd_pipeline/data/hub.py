@@ -14,7 +14,8 @@ from pathlib import Path
 from mvd_pipeline.atomic import write_json_atomic
 from mvd_pipeline.data.features import views_of
 from mvd_pipeline.data.location import dataset_path, is_repo_id, local_dataset, local_dataset_at
-from mvd_pipeline.data.writer import check_metadata, is_lerobot_dataset, read_info, sidecar, spool_dir, spooled_files
+from mvd_pipeline.data.metadata import check_metadata, is_lerobot_dataset, read_info, sidecar, spool_dir
+from mvd_pipeline.data.writer import spooled_files
 from mvd_pipeline.errors import UserError
 
 PROVENANCE = "meta/mvd_provenance.json"  # our collection log inside the dataset (lerobot ignores it)
@@ -72,7 +73,7 @@ def _task_strings(path: Path) -> list[str]:
     return [str(t) for t in pd.read_parquet(tasks_file).index]
 
 
-def _require_online(action: str) -> None:
+def require_online(action: str) -> None:
     from huggingface_hub import constants
 
     if constants.HF_HUB_OFFLINE:
@@ -82,7 +83,7 @@ def _require_online(action: str) -> None:
         )
 
 
-def _network_error(action: str, error: Exception) -> UserError:
+def network_error(action: str, error: Exception) -> UserError:
     cause = str(error).splitlines()[0] if str(error) else type(error).__name__
     return UserError(
         f"cannot {action}: {type(error).__name__}: {cause}; check the network, the repo id "
@@ -99,7 +100,7 @@ def push_dataset(root: Path | str, repo_id: str, private: bool = False) -> str:
             "again (it finishes them) before pushing"
         )
     check_metadata(path)  # before any network: a damaged file is named here, not deep in lerobot
-    _require_online(f"push {repo_id}")
+    require_online(f"push {repo_id}")
     from huggingface_hub import get_token
 
     if not get_token():
@@ -120,7 +121,7 @@ def push_dataset(root: Path | str, repo_id: str, private: bool = False) -> str:
     except UserError:
         raise
     except Exception as e:  # noqa: BLE001 - every Hub failure becomes one line
-        raise _network_error(f"push {repo_id}", e) from e
+        raise network_error(f"push {repo_id}", e) from e
     return f"https://huggingface.co/datasets/{repo_id}"
 
 
@@ -131,7 +132,7 @@ def pull_dataset(repo_id: str, root: Path | str = "datasets") -> Path:
         return path  # already here: reading it needs no network
     if path.exists():
         raise UserError(f"{path} exists but is not a LeRobot dataset; remove it or choose another --root")
-    _require_online(f"pull {repo_id}")
+    require_online(f"pull {repo_id}")
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     staging = sidecar(path, "pull")
@@ -141,7 +142,7 @@ def pull_dataset(repo_id: str, root: Path | str = "datasets") -> Path:
     except UserError:
         raise
     except Exception as e:  # noqa: BLE001
-        raise _network_error(f"pull {repo_id}", e) from e
+        raise network_error(f"pull {repo_id}", e) from e
     os.replace(staging, path)
     return path
 

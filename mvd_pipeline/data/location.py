@@ -6,7 +6,7 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-from mvd_pipeline.data.writer import is_lerobot_dataset
+from mvd_pipeline.data.metadata import is_lerobot_dataset
 from mvd_pipeline.errors import UserError
 
 REPO_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*/[A-Za-z0-9][A-Za-z0-9._-]*$")

@@ -13,6 +13,7 @@ shadow map and an offscreen buffer of exactly `size` x `size`; together ~8x fast
 from __future__ import annotations
 
 import atexit
+import ctypes
 import weakref
 from collections.abc import Sequence
 
@@ -105,9 +106,17 @@ class CameraRenderer:
     def render(self, data) -> dict[str, np.ndarray]:
         """One image per camera for the current state of `data` (fresh arrays, safe to keep)."""
         frames = {}
-        for cam in self.cameras:
-            self._renderer.update_scene(data, camera=cam, scene_option=self._option)
-            frames[cam] = self._renderer.render()  # upright, new array each call
+        try:
+            for cam in self.cameras:
+                self._renderer.update_scene(data, camera=cam, scene_option=self._option)
+                frames[cam] = self._renderer.render()  # upright, new array each call
+        except ctypes.ArgumentError as e:
+            # A Ctrl-C or SIGTERM (raised as KeyboardInterrupt, signals.py) that lands while ctypes
+            # converts an argument of an EGL call comes out as ctypes.ArgumentError; give it back as the
+            # interrupt it is, so every stage stops cleanly on it.
+            if isinstance(e.__context__, KeyboardInterrupt) or "KeyboardInterrupt" in str(e):
+                raise KeyboardInterrupt from None
+            raise
         return frames
 
     def close(self) -> None:

@@ -25,7 +25,7 @@ from pathlib import Path
 
 from mvd_pipeline import __version__
 from mvd_pipeline.atomic import check_writable
-from mvd_pipeline.data.hub import PAPER, _network_error, _require_online
+from mvd_pipeline.data.hub import PAPER, network_error, require_online
 from mvd_pipeline.data.location import is_repo_id, repo_id_of
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.runs.checkpoint import FORMAT, list_checkpoints, load_checkpoint
@@ -140,7 +140,7 @@ def _download(spec: str, repo_id: str, revision: str | None, patterns: list[str]
             f"cache ({type(e).__name__}); check the network and try again"
         ) from None
     except (HfHubHTTPError, httpx.HTTPError, OSError) as e:
-        raise _network_error(f"fetch the Hub model {name}", e) from None
+        raise network_error(f"fetch the Hub model {name}", e) from None
 
 
 def read_model_config(folder: Path, spec: str) -> dict:
@@ -481,7 +481,7 @@ def push_model(
         raise UserError(f"{chosen} has no optimiser state ({TRAINING}); drop --with-optimizer")
     if dry_run is not None:
         return _write_dry_run(run_dir, chosen, Path(dry_run), repo_id, with_optimizer, license)
-    _require_online(f"push {repo_id}")
+    require_online(f"push {repo_id}")
     from huggingface_hub import HfApi, get_token
 
     token = get_token()
@@ -502,7 +502,7 @@ def push_model(
         except UserError:
             raise
         except Exception as e:  # noqa: BLE001 - every Hub failure becomes one line
-            raise _network_error(f"push {repo_id}", e) from e
+            raise network_error(f"push {repo_id}", e) from e
     return f"https://huggingface.co/{repo_id}"
 
 

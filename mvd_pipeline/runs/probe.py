@@ -17,18 +17,13 @@ cos and sin of its angles.
 mean gets; below 0 is worse than that. A group is a named part of the state (`TaskSpec.state_groups`, stored as the
 dataset's `observation.state` names "group.i"); without names the whole state is one group "state".
 
-Ridge: features and targets are standardised on the fit steps (scales floored at 1% of the typical
-one; features constant on the fit steps get no weight); the strength is alpha = c * n_fit with c
-picked per state group from `RIDGE_C` by a held-out-within-fit search (4-fold over the fit
-episodes; the last quarter of the steps when there is one fit episode; the largest c when no c
-beats the mean there), then refit on all of them. Closed form in float64 numpy (primal or dual,
-whichever matrix is smaller).
+The ridge regression and its R^2 are `runs/ridge.py` (pure numpy).
 
 View subsets: "all" cameras, then each camera alone ("<view> only"). PoE methods fuse only the
 present views (the fusion mask); stacked baselines get black images for the others: the same path as
 `mvd eval --views`.
 
-Entry points: `probe_run` (`mvd probe`), `PretrainProbe` (pretrain's held-out metrics),
+Used by `stages/probe.py` (`mvd probe`), `PretrainProbe` (pretrain's held-out metrics) and
 `cross_validated_r2` (`mvd eval`'s evaluation episodes).
 """
 
@@ -37,32 +32,26 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from mvd_pipeline.atomic import check_writable, save_figure_atomic
+from mvd_pipeline.atomic import save_figure_atomic
 from mvd_pipeline.errors import UserError
-from mvd_pipeline.views import check_views
+from mvd_pipeline.runs.ridge import (
+    CV_FOLDS,
+    Groups,
+    Ridge,
+    fit_ridge,
+    kfold_r2,
+    mean_r2,
+    r2_by_group,
+)
 
-RIDGE_C = tuple(10.0**k for k in range(-5, 4))  # alpha = c * (fit steps), searched
-INNER_FOLDS = 4  # the strength is picked by k-fold over the fit episodes
-MIN_EPISODES = 2
 FEATURES = ("state", "embedding", "pixels")  # what is probed; see episode_features
 PIXEL_PROBE_SIZE = 16  # "pixels": frames average-pooled to this size (768 floats a camera)
-# k of the cross-validations over episodes (`mvd eval`; `mvd probe` on episodes that are not the
-# run's own split). 40 reacher episodes show 40 targets, a tenth held out only 4: on one model
-# blind_left's to_target R^2 read 0.46 on 4 held-out episodes and 0.05 with all 40 scored.
-CV_FOLDS = 5
-Groups = list[tuple[str, int]]
-
-
-def cv_folds(episodes: int, folds: int = CV_FOLDS) -> int:
-    """The k of a k-fold cross-validation over `episodes` episodes: never more folds than episodes."""
-    return min(episodes, folds)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -194,153 +183,6 @@ def episode_features(
     return out
 
 
-# ------------------------------------------------------------------------------------------------
-# Ridge regression and R^2
-
-
-@dataclass
-class Ridge:
-    x_mean: np.ndarray
-    x_scale: np.ndarray
-    y_mean: np.ndarray
-    y_scale: np.ndarray
-    weight: np.ndarray  # (F', S) on the kept standardised features and standardised targets
-    c: dict[str, float]  # per target group: alpha / n_fit
-    search: dict = field(default_factory=dict)  # group -> {c: held-out-within-fit R^2 (standardised)}
-    keep: np.ndarray | None = None  # (F,) bool: the features that vary on the fit steps (None: all)
-
-    def predict(self, x: np.ndarray) -> np.ndarray:
-        xs = (np.asarray(x, np.float64) - self.x_mean) / self.x_scale
-        if self.keep is not None:
-            xs = xs[:, self.keep]
-        return xs @ self.weight * self.y_scale + self.y_mean
-
-
-def _standardise(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Mean and scale per column. The scale is floored at 1% of the columns' RMS spread: a column that
-    (almost) never moves on the fit steps (a saturated unit, an unused class) is not blown up into a
-    huge input that another episode's small change turns into a wild prediction."""
-    mean = a.mean(0)
-    std = a.std(0)
-    typical = float(np.sqrt(np.mean(std**2))) if std.size else 0.0
-    scale = np.maximum(std, 1e-2 * typical) if typical > 0 else np.ones_like(std)
-    scale[scale <= 0] = 1.0
-    return mean, scale
-
-
-def _solver(x: np.ndarray, y: np.ndarray):
-    """alpha -> weights (F, S) of ridge on (x, y), one eigendecomposition for all alphas."""
-    n, d = x.shape
-    if n >= d:
-        evals, vecs = np.linalg.eigh(x.T @ x)
-        proj = vecs.T @ (x.T @ y)
-        return lambda alpha: vecs @ (proj / (np.maximum(evals, 0.0) + alpha)[:, None])
-    evals, vecs = np.linalg.eigh(x @ x.T)  # dual: w = x^T (x x^T + alpha)^-1 y
-    proj = vecs.T @ y
-    return lambda alpha: x.T @ (vecs @ (proj / (np.maximum(evals, 0.0) + alpha)[:, None]))
-
-
-def fit_ridge(
-    x: np.ndarray,
-    y: np.ndarray,
-    episode: np.ndarray | None = None,
-    groups: Groups | None = None,
-    cs: Sequence[float] = RIDGE_C,
-) -> Ridge:
-    """Ridge from features x (N, F) to targets y (N, S); the strength picked per target group on
-    held-out fit episodes.
-
-    episode (N,): the episode of each row, for the inner search: k-fold over the fit episodes
-    (k = min(INNER_FOLDS, episodes); episode j in fold j mod k); with one episode, its last quarter of
-    steps is the validation part.
-    groups: (name, size) of the target columns (default: one group per column). Each group gets the c
-    with the best validation R^2 over its columns (ridge solves every column independently, so one
-    group's choice does not affect another's weights); the largest c when none scores above 0.
-    """
-    x = np.asarray(x, np.float64)
-    y = np.asarray(y, np.float64).reshape(len(x), -1)
-    if len(x) < 2:
-        raise UserError(f"the probe needs at least 2 steps to fit on, not {len(x)}")
-    groups = [(str(i), 1) for i in range(y.shape[1])] if groups is None else list(groups)
-    if sum(size for _, size in groups) != y.shape[1]:
-        raise ValueError(f"groups {groups} do not cover the {y.shape[1]} target columns")
-    # A feature constant on the fit steps (an unused class, a dead unit) gets no weight at all: it has
-    # nothing to fit with, and another episode where it moves must not move the prediction.
-    std = x.std(0)
-    keep = std > 1e-6 * max(float(np.sqrt(np.mean(std**2))), 1e-12)
-    x_mean, x_scale = _standardise(x)
-    y_mean, y_scale = _standardise(y)
-    xs, ys = ((x - x_mean) / x_scale)[:, keep], (y - y_mean) / y_scale
-    if xs.shape[1] == 0:  # nothing varies: the prediction is the fit mean
-        xs = np.zeros((len(x), 1))
-        keep = np.zeros(x.shape[1], bool)
-        keep_any = False
-    else:
-        keep_any = True
-    ids = np.zeros(len(x), np.int64) if episode is None else np.asarray(episode)
-    distinct = list(dict.fromkeys(ids.tolist()))
-    if len(distinct) >= 2:  # k-fold over the fit episodes
-        k = min(INNER_FOLDS, len(distinct))
-        folds = [np.isin(ids, distinct[j::k]) for j in range(k)]
-    else:  # one episode: its last quarter of steps
-        val = np.zeros(len(x), bool)
-        val[len(x) - max(1, len(x) // 4) :] = True
-        folds = [val]
-    bounds = np.cumsum([0] + [size for _, size in groups])
-    chosen = {name: 1e-2 for name, _ in groups}  # when there is too little to search on
-    search: dict[str, dict[float, float]] = {name: {} for name, _ in groups}
-    folds = [val for val in folds if val.any() and (~val).sum() >= 2]
-    if folds:
-        sse = np.zeros((len(cs), y.shape[1]))
-        sst = np.zeros(y.shape[1])
-        for val in folds:
-            solve = _solver(xs[~val], ys[~val])
-            n_tr = int((~val).sum())
-            yv = ys[val]
-            sst += ((yv - yv.mean(0)) ** 2).sum(0)
-            for i, c in enumerate(cs):
-                sse[i] += ((yv - xs[val] @ solve(c * n_tr)) ** 2).sum(0)
-        for (name, _), lo, hi in zip(groups, bounds[:-1], bounds[1:]):
-            total = float(sst[lo:hi].sum())
-            for i, c in enumerate(cs):
-                score = 1.0 - float(sse[i, lo:hi].sum()) / total if total > 0 else -math.inf
-                search[name][float(c)] = score if math.isfinite(score) else -math.inf
-            best = max(search[name], key=lambda c: search[name][c])
-            # No strength beats answering the mean on the inner folds: the probe found nothing, so it
-            # shrinks all the way (about the fit mean) rather than trusting the least bad overfit.
-            chosen[name] = best if search[name][best] > 0 else float(max(cs))
-    solve = _solver(xs, ys)
-    weight = np.zeros((xs.shape[1], y.shape[1]))
-    for c in set(chosen.values()):
-        full = solve(c * len(x))
-        for (name, _), lo, hi in zip(groups, bounds[:-1], bounds[1:]):
-            if chosen[name] == c:
-                weight[:, lo:hi] = full[:, lo:hi]
-    if not keep_any:
-        return Ridge(x_mean, x_scale, y_mean, y_scale, np.zeros((0, y.shape[1])), chosen, search, keep)
-    return Ridge(x_mean, x_scale, y_mean, y_scale, weight, chosen, search, keep)
-
-
-def r2_by_group(y: np.ndarray, pred: np.ndarray, groups: Groups) -> dict[str, float]:
-    """1 - SSE/SST per group, summed over its dimensions and steps (SST around y's own mean);
-    NaN where the group does not vary over these steps."""
-    y = np.asarray(y, np.float64).reshape(len(y), -1)
-    pred = np.asarray(pred, np.float64).reshape(y.shape)
-    sse = ((y - pred) ** 2).sum(0)
-    sst = ((y - y.mean(0)) ** 2).sum(0)
-    out, start = {}, 0
-    for name, size in groups:
-        e, s = float(sse[start : start + size].sum()), float(sst[start : start + size].sum())
-        out[name] = 1.0 - e / s if s > 1e-12 * max(1, len(y)) else float("nan")
-        start += size
-    return out
-
-
-def mean_r2(r2: dict[str, float]) -> float:
-    values = [v for v in r2.values() if math.isfinite(v)]
-    return float(np.mean(values)) if values else float("nan")
-
-
 def probe_targets(ys: Sequence[np.ndarray], groups: Groups) -> tuple[list[np.ndarray], Groups]:
     """The states the probe scores: every angle group (`envs.ANGLE_STATE_GROUPS`) as the cos and the sin
     of each angle, since a raw angle that wraps puts one pose at two far-apart values."""
@@ -378,25 +220,10 @@ def fit_and_score(
 def cross_validated_r2(
     xs: Sequence[np.ndarray], ys: Sequence[np.ndarray], groups: Groups, folds: int = CV_FOLDS
 ) -> dict[str, float]:
-    """k-fold over episodes (k = cv_folds(episodes, folds); episode i in fold i mod k): every episode is
-    predicted by a probe fit on the others; R^2 over all the pooled predictions. Needs 2+ episodes."""
-    if len(xs) < MIN_EPISODES:
-        raise UserError(f"the probe needs at least {MIN_EPISODES} episodes, not {len(xs)}")
+    """`ridge.kfold_r2` on the probe's targets (`probe_targets`): every episode predicted by a probe fit
+    on the others. Needs 2+ episodes."""
     ys, groups = probe_targets(ys, groups)
-    k = cv_folds(len(xs), folds)
-    preds = [None] * len(xs)
-    for fold in range(k):
-        fit = [i for i in range(len(xs)) if i % k != fold]
-        ridge = fit_ridge(
-            np.concatenate([xs[i] for i in fit]),
-            np.concatenate([ys[i] for i in fit]),
-            np.concatenate([np.full(len(xs[i]), i) for i in fit]),
-            groups,
-        )
-        for i in range(len(xs)):
-            if i % k == fold:
-                preds[i] = ridge.predict(xs[i])
-    return r2_by_group(np.concatenate(ys), np.concatenate(preds), groups)
+    return kfold_r2(xs, ys, groups, folds)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -456,7 +283,7 @@ def read_states(path: Path, episodes: Sequence[int]) -> dict[int, np.ndarray]:
     return out
 
 
-def _spread(items: Sequence[int], at_most: int) -> list[int]:
+def spread(items: Sequence[int], at_most: int) -> list[int]:
     """At most `at_most` of `items`, evenly spread (all of them when there are few)."""
     items = list(items)
     if at_most <= 0 or len(items) <= at_most:
@@ -528,20 +355,20 @@ class PretrainProbe:
     spread), score on up to `episodes` held-out ones, every view subset. States are read once."""
 
     def __init__(self, cache, dataset_path: Path, train_eps: Sequence[int], held_out: Sequence[int], episodes: int = 8):
-        from mvd_pipeline.data.writer import read_info
+        from mvd_pipeline.data.metadata import read_info
 
         self.cache = cache
         self.views = list(cache.views)
         self.groups = dataset_state_groups(read_info(dataset_path))
-        self.fit_eps = _spread(sorted(train_eps), episodes)
-        self.score_eps = _spread(sorted(held_out), episodes)
+        self.fit_eps = spread(sorted(train_eps), episodes)
+        self.score_eps = spread(sorted(held_out), episodes)
         self.states = read_states(dataset_path, self.fit_eps + self.score_eps)
 
     @classmethod
     def create(cls, cache, dataset_path: Path, train_eps, held_out, episodes: int = 8) -> PretrainProbe | None:
         """None when there is nothing to probe: no state in the dataset, no held-out episode, or off."""
         from mvd_pipeline.data.features import STATE
-        from mvd_pipeline.data.writer import read_info
+        from mvd_pipeline.data.metadata import read_info
 
         if episodes <= 0 or not held_out or not train_eps:
             return None
@@ -603,10 +430,6 @@ def write_plot(path: Path, rows: list[dict], groups: Groups, title: str) -> Path
     return save_figure_atomic(fig, path)
 
 
-def _count(n: int, noun: str) -> str:
-    return f"{n} {noun}{'' if n == 1 else 's'}"
-
-
 def json_safe(value):
     """`value` with every non-finite float as None: strict JSON (no NaN), which every reader parses."""
     if isinstance(value, float):
@@ -616,203 +439,3 @@ def json_safe(value):
     if isinstance(value, (list, tuple)):
         return [json_safe(v) for v in value]
     return value
-
-
-@dataclass
-class ProbeReport:
-    summary: dict
-    table: str
-    json_path: Path
-    plot_path: Path
-
-
-def choose_split(state: dict, path: Path, num_episodes: int) -> tuple[list[int], list[int], str]:
-    """(fit episodes, score episodes, where the split comes from): the run's own split when it was
-    pretrained on this dataset (episodes added since are scored too). Else no fit episodes: every
-    episode is scored by cross-validation (`probe_subsets`), since none is held out from the run."""
-    from mvd_pipeline.data.cache import split_episodes
-
-    train_cfg = (state.get("recipe") or {}).get("train") or {}
-    fraction = float(train_cfg.get("holdout_fraction", 0.1))
-    seed = int(train_cfg.get("seed", 0))
-    recorded = state.get("dataset") or {}
-    try:
-        same = Path(recorded.get("path", "")).resolve() == Path(path).resolve()
-    except OSError:
-        same = False
-    n_run = recorded.get("episodes")
-    if same and state.get("kind") == "pretrain" and isinstance(n_run, int) and 2 <= n_run <= num_episodes:
-        held = recorded.get("held_out")
-        if held is None:
-            held = split_episodes(n_run, fraction, seed)[1]
-        held = sorted(int(i) for i in held)
-        if held:
-            fit = [i for i in range(n_run) if i not in set(held)]
-            score = held + list(range(n_run, num_episodes))
-            return (
-                fit,
-                score,
-                (f"the run's own split (holdout {fraction:g}, seed {seed}): scored on episodes it never trained on"),
-            )
-    if not same:
-        why = "the run was not trained on this dataset: every episode is new to it"
-    elif state.get("kind") == "finetune":
-        why = "the run trained on every episode of this dataset (finetune), so the scored ones are not unseen"
-    elif isinstance(n_run, int) and n_run > num_episodes:
-        why = (
-            f"the run trained on {n_run} episodes of this dataset and it now has {num_episodes}, so its split "
-            "does not apply and the scored ones may not be unseen"
-        )
-    else:
-        why = "the run held out no episodes of this dataset, so the scored ones are not unseen"
-    # the fold count is probe_run's: --episodes may score fewer than num_episodes
-    return [], list(range(num_episodes)), f"cross-validation over episodes; {why}"
-
-
-def _limit(fit: list[int], score: list[int], episodes: int | None) -> tuple[list[int], list[int]]:
-    """At most `episodes` in all, in the split's proportion, at least one of each."""
-    if episodes is None or episodes >= len(fit) + len(score):
-        return fit, score
-    n_score = min(len(score), max(1, int(round(episodes * len(score) / (len(fit) + len(score))))))
-    n_fit = max(1, episodes - n_score)
-    return _spread(fit, n_fit), _spread(score, n_score)
-
-
-def probe_run(
-    run: str | Path,
-    dataset: str | Path,
-    root: Path = Path("datasets"),
-    episodes: int | None = None,
-    json_out: Path | None = None,
-    plot_out: Path | None = None,
-    device: str = "cpu",
-    show_progress: bool = True,
-    features: str = "state",
-) -> ProbeReport:
-    """`mvd probe`: every check first (one-line UserError, nothing written), then the probe, then the
-    JSON and PNG (each written to a temp name and renamed)."""
-    from mvd_pipeline.atomic import write_json_atomic
-    from mvd_pipeline.data.cache import EpisodeCache
-    from mvd_pipeline.data.features import STATE, views_of
-    from mvd_pipeline.data.hub import open_dataset
-    from mvd_pipeline.data.writer import read_info
-    from mvd_pipeline.runs.checkpoint import agent_from_checkpoint, load_checkpoint
-    from mvd_pipeline.runs.hub import results_dir
-
-    check_features(features, "--features")  # before anything is loaded
-    if episodes is not None and episodes < MIN_EPISODES:
-        raise UserError(f"--episodes must be at least {MIN_EPISODES} (fit on some, score on others), not {episodes}")
-    checkpoint = load_checkpoint(run)  # a run, checkpoint or model folder, or a Hub model USER/NAME[@revision]
-    description = checkpoint.agent_description
-    views = list(checkpoint.state["dataset"]["views"])
-    path = open_dataset(dataset, root)
-    info = read_info(path)
-    columns = info["features"]
-    if STATE not in columns:
-        raise UserError(
-            f"{path} has no {STATE} feature, so there is no true state to probe; use a dataset "
-            "recorded by `mvd collect`"
-        )
-    check_views(views, views_of(columns), path.name, "probe with a dataset of the model's task and cameras")
-    action_dim = int(np.prod(columns["action"]["shape"])) if "action" in columns else -1
-    if action_dim != description["action_dim"]:
-        raise UserError(
-            f"{path.name} has {action_dim}-dim actions, the model {description['action_dim']}; "
-            "probe with a dataset of the model's task"
-        )
-    total = int(info.get("total_episodes", 0))
-    if total < MIN_EPISODES:
-        raise UserError(
-            f"{path.name} has {total} episode(s); the probe needs at least {MIN_EPISODES} "
-            "(fit on some, score on others): collect more"
-        )
-    fit, score, source = choose_split(checkpoint.state, path, total)
-    fit, score = _limit(fit, score, episodes)
-    groups = dataset_state_groups(info)
-    run_dir = results_dir(run, checkpoint.path)  # a Hub model's: runs/hub/USER/NAME, never the HF cache
-    json_path = Path(json_out) if json_out else run_dir / "probe" / f"{path.name}.json"
-    plot_path = Path(plot_out) if plot_out else run_dir / "probe" / f"{path.name}.png"
-    for target in (json_path, plot_path):
-        check_writable(target, "pass another --json/--plot")
-
-    agent = agent_from_checkpoint(checkpoint, device)
-    cache = EpisodeCache.load_or_build(path, views=views, image_size=description["image_size"], progress=show_progress)
-    states = read_states(path, fit + score)
-    start = time.perf_counter()
-    rows = probe_subsets(agent, cache, views, fit, score, states, groups, features=features)
-    seconds = time.perf_counter() - start
-    steps = {"fit": int(sum(len(states[e]) for e in fit)), "score": int(sum(len(states[e]) for e in score))}
-    folds = 0 if fit else cv_folds(len(score))  # 0: one fit on the fit episodes
-    summary = {
-        "run": str(run_dir),
-        "checkpoint": str(checkpoint.path),
-        "step": checkpoint.step,
-        "method": description["method"],
-        "fusion": "stack" if agent.world_model.stacked else "poe",
-        "dataset": str(path),
-        "views": views,
-        "groups": [{"name": g, "size": s} for g, s in groups],
-        "split": {"fit_episodes": fit, "score_episodes": score, "folds": folds, "steps": steps, "source": source},
-        "features": {
-            "state": f"(h, z) filtered with posterior modes, {agent.world_model.feat_dim} floats per step",
-            "embedding": "the present cameras' image embeddings (in the NCE's score space where there is one), no RSSM",
-            "pixels": f"the present cameras' frames average-pooled to {PIXEL_PROBE_SIZE} x {PIXEL_PROBE_SIZE}, "
-            "no model",
-        }[features],
-        "ridge": {
-            "standardised": "features and targets, on the fit steps",
-            "alpha": "c * fit steps, c picked from "
-            + ", ".join(f"{c:g}" for c in RIDGE_C)
-            + f" per state group by {INNER_FOLDS}-fold cross-validation over the fit episodes, then refit on all",
-        },
-        "r2": "1 - SSE/SST per state group, summed over its dimensions and the scored steps",
-        "subsets": rows,
-        "seconds": round(seconds, 3),
-    }
-    scored = _count(len(score), "held-out episode") if fit else f"{folds}-fold over {_count(len(score), 'episode')}"
-    title = f"{description['method']} step {checkpoint.step} on {path.name}: linear probe of the state, {scored}"
-    write_plot(plot_path, rows, groups, title)
-    write_json_atomic(json_path, json_safe(summary))
-    how = (
-        f"ridge fit on {_count(len(fit), 'episode')} ({steps['fit']} steps), R^2 on "
-        f"{_count(len(score), 'held-out episode')} ({steps['score']} steps)"
-        if fit
-        else f"R^2 of {_count(len(score), 'episode')} ({steps['score']} steps), {folds}-fold cross-validation "
-        "(each episode scored by a ridge fit on the others)"
-    )
-    source_of = {"state": "", "embedding": "'s image embeddings", "pixels": "'s cameras' pooled pixels (no model)"}
-    header = (
-        f"linear probe of {path.name}'s state from {description['method']}{source_of[features]} "
-        f"(step {checkpoint.step}): {how}"
-    )
-    return ProbeReport(
-        summary=summary, table=header + "\n" + format_table(rows, groups), json_path=json_path, plot_path=plot_path
-    )
-
-
-__all__ = [
-    "CV_FOLDS",
-    "FEATURES",
-    "MIN_EPISODES",
-    "PretrainProbe",
-    "ProbeReport",
-    "Ridge",
-    "choose_split",
-    "cross_validated_r2",
-    "cv_folds",
-    "dataset_state_groups",
-    "episode_features",
-    "fit_and_score",
-    "fit_ridge",
-    "format_table",
-    "json_safe",
-    "mean_r2",
-    "metric_values",
-    "probe_run",
-    "probe_subsets",
-    "r2_by_group",
-    "read_states",
-    "task_state_groups",
-    "view_subsets",
-    "write_plot",
-]

@@ -24,15 +24,8 @@ from mvd_pipeline import __version__
 from mvd_pipeline.data.episodes import EpisodeRecord
 from mvd_pipeline.data.hub import append_provenance
 from mvd_pipeline.data.location import dataset_path
-from mvd_pipeline.data.writer import (
-    BackgroundDatasetWriter,
-    DatasetSpec,
-    DatasetWriter,
-    check_metadata,
-    is_lerobot_dataset,
-    read_info,
-    sidecar,
-)
+from mvd_pipeline.data.metadata import check_metadata, is_lerobot_dataset, read_info, sidecar
+from mvd_pipeline.data.writer import BackgroundDatasetWriter, DatasetSpec, DatasetWriter
 from mvd_pipeline.envs import get_task_spec, make_env, resolve_views
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.image_size import IMAGE_SIZE

@@ -10,7 +10,8 @@ from pathlib import Path
 import torch
 
 from mvd_pipeline.data.features import dataset_features
-from mvd_pipeline.data.writer import DatasetSpec, committed_info, is_lerobot_dataset
+from mvd_pipeline.data.metadata import committed_info, is_lerobot_dataset
+from mvd_pipeline.data.writer import DatasetSpec
 from mvd_pipeline.envs import get_task_spec
 from mvd_pipeline.errors import UserError
 

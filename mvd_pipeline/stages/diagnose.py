@@ -402,7 +402,7 @@ def reward_targets(agent, views: list[str], dataset, root: Path, groups) -> dict
     from mvd_pipeline.data.cache import EpisodeCache
     from mvd_pipeline.data.features import STATE, views_of
     from mvd_pipeline.data.hub import open_dataset, read_provenance
-    from mvd_pipeline.data.writer import read_info
+    from mvd_pipeline.data.metadata import read_info
     from mvd_pipeline.runs.probe import episode_features, read_states
     from mvd_pipeline.views import check_views
 

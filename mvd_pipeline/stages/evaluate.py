@@ -194,7 +194,8 @@ def evaluate(
 def probe_state(task: str, data: list) -> tuple[dict[str, float | None] | None, str]:
     """R^2 per state group of a ridge probe from the policy's filtered (h, z) to the true state,
     cross-validated over the evaluation episodes (each predicted by a fit on the others)."""
-    from mvd_pipeline.runs.probe import MIN_EPISODES, cross_validated_r2, cv_folds, mean_r2, task_state_groups
+    from mvd_pipeline.runs.probe import cross_validated_r2, task_state_groups
+    from mvd_pipeline.runs.ridge import MIN_EPISODES, cv_folds, mean_r2
 
     if len(data) < MIN_EPISODES:
         return None, (

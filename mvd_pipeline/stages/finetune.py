@@ -30,7 +30,8 @@ from mvd_pipeline.config import Recipe
 from mvd_pipeline.data.decode import stored_image_size
 from mvd_pipeline.data.features import image_key
 from mvd_pipeline.data.location import repo_id_of
-from mvd_pipeline.data.writer import BackgroundDatasetWriter, check_metadata, is_lerobot_dataset, read_info
+from mvd_pipeline.data.metadata import check_metadata, is_lerobot_dataset, read_info
+from mvd_pipeline.data.writer import BackgroundDatasetWriter
 from mvd_pipeline.envs import get_task_spec, make_env
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.image_size import IMAGE_SIZE

@@ -6,6 +6,8 @@ import stat
 import pytest
 from conftest import one_line_error as _one_line_error
 
+pytestmark = pytest.mark.slow  # out of make test-fast: each bad input goes through the real command line
+
 
 @pytest.mark.parametrize(
     "args, needles",

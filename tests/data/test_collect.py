@@ -11,7 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mvd_pipeline.data.writer import read_info, spool_dir, spooled_files
+from mvd_pipeline.data.metadata import read_info, spool_dir
+from mvd_pipeline.data.writer import spooled_files
 from mvd_pipeline.envs import make_env
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.stages.collect import CollectConfig, collect

@@ -4,9 +4,11 @@ import httpx
 import pytest
 
 from mvd_pipeline.data import hub
-from mvd_pipeline.data.writer import spool_dir
+from mvd_pipeline.data.metadata import spool_dir
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.stages.collect import CollectConfig, collect
+
+pytestmark = pytest.mark.slow  # out of make test-fast: datasets are collected for the push and pull paths
 
 
 @pytest.fixture(scope="module")

@@ -30,6 +30,8 @@ from mvd_pipeline.data.hub import open_dataset
 from mvd_pipeline.data.sampler import SequenceSampler, time_one_batch
 from mvd_pipeline.errors import UserError
 
+pytestmark = pytest.mark.slow  # out of make test-fast: datasets are collected and decoded through lerobot
+
 REPO = Path(__file__).resolve().parents[2]
 # the hand-made dataset has a 3-step episode on purpose: samplers with T > 3 leave it out, with a warning
 SHORT_EPISODE = pytest.mark.filterwarnings("ignore:1 of 5 episodes are shorter:UserWarning")

@@ -10,6 +10,8 @@ import pytest
 
 from mvd_pipeline.envs import TASKS, make_env
 
+pytestmark = pytest.mark.slow  # out of make test-fast: every task's simulator is built and stepped
+
 DMC_TASKS = ["reacher_blind", "reacher_single", "pendulum_dual", "pendulum_single"]
 STATE_DIMS = {"reacher_blind": 6, "reacher_single": 6, "pendulum_dual": 3, "pendulum_single": 3}
 

@@ -124,3 +124,33 @@ def test_each_task_record_holds_its_simulator_scene_and_robot():
         "lift_single": "panda",
     }
     assert TASK_SIMULATOR == {name: spec.simulator for name, spec in TASKS.items()}
+
+
+def test_an_interrupt_inside_an_egl_call_stays_an_interrupt():
+    """SIGINT landing while ctypes converts an EGL call's argument surfaces as ctypes.ArgumentError
+    (seen once in the Ctrl-C test of collect); the renderer gives it back as KeyboardInterrupt, and
+    any other ArgumentError unchanged."""
+    import ctypes
+
+    import pytest
+
+    from mvd_pipeline.envs.rendering import CameraRenderer
+
+    class Failing:
+        def __init__(self, error):
+            self.error = error
+
+        def update_scene(self, *args, **kwargs):
+            pass
+
+        def render(self):
+            raise self.error
+
+    renderer = object.__new__(CameraRenderer)
+    renderer.cameras, renderer._option = ["cam"], None
+    renderer._renderer = Failing(ctypes.ArgumentError("argument 1: KeyboardInterrupt: "))
+    with pytest.raises(KeyboardInterrupt):
+        renderer.render(None)
+    renderer._renderer = Failing(ctypes.ArgumentError("argument 2: TypeError: wrong type"))
+    with pytest.raises(ctypes.ArgumentError):
+        renderer.render(None)

@@ -18,6 +18,8 @@ from mvd_pipeline.errors import UserError
 from mvd_pipeline.stages.collect import CollectConfig, collect
 from mvd_pipeline.stages.policies import check_policy, make_policy
 
+pytestmark = pytest.mark.slow  # out of make test-fast: the scripted experts play whole episodes in the simulators
+
 LIFT_PROBE = Path(__file__).with_name("lift_expert_probe.py")
 SEEDS = (1_000_000, 1_000_001, 1_000_002)
 

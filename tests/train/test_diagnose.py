@@ -25,6 +25,8 @@ from mvd_pipeline.stages.diagnose import RANDOM_STEPS, UNREWARDED, diagnose, for
 from mvd_pipeline.stages.evaluate import EVAL_SEED
 from mvd_pipeline.stages.policies import make_policy
 
+pytestmark = pytest.mark.slow  # out of make test-fast: a run is trained and its diagnostics play episodes
+
 TASK, VIEWS, SIZE = "reacher_blind", ["blind_right", "blind_left"], 32
 HEAD, VALUE = 0.75, 2.5  # the still model's reward head and critic
 

@@ -20,6 +20,8 @@ from mvd_pipeline.errors import UserError
 from mvd_pipeline.runs import hub
 from mvd_pipeline.runs.checkpoint import latest_checkpoint, load_checkpoint, stored_recipe
 
+pytestmark = pytest.mark.slow  # out of make test-fast: a run is trained, pushed, fetched and evaluated
+
 TASK, STEPS, SIZE = "pendulum_dual", 12, 32
 REPO = "alice/pend-mvd"
 COMMIT = "0123456789abcdef0123456789abcdef01234567"
@@ -31,10 +33,10 @@ def run(tmp_path_factory) -> tuple[Path, Path]:
     """A tiny pretrained run with what a card reads: an eval summary, a probe summary and its curves."""
     from mvd_pipeline.config import load_recipe
     from mvd_pipeline.runs.plots import plot_run
-    from mvd_pipeline.runs.probe import probe_run
     from mvd_pipeline.stages.collect import CollectConfig, collect
     from mvd_pipeline.stages.evaluate import evaluate_study
     from mvd_pipeline.stages.pretrain import pretrain
+    from mvd_pipeline.stages.probe import probe_run
 
     root = tmp_path_factory.mktemp("model-hub")
     config = CollectConfig(TASK, 3, "alice/pend", root, episode_steps=STEPS, video=False, size=SIZE)
@@ -230,8 +232,8 @@ def test_the_cli_round_trip_in_fresh_processes(run, dry, tmp_path, mvd):
 
 
 def test_probe_collect_and_finetune_take_the_hub_model(run, hub_cache, tmp_path):
-    from mvd_pipeline.runs.probe import probe_run
     from mvd_pipeline.stages.collect import CollectConfig, collect
+    from mvd_pipeline.stages.probe import probe_run
 
     dataset, run_dir = run
     assert stored_recipe(REPO, hub=True) == stored_recipe(run_dir)

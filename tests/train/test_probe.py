@@ -17,9 +17,11 @@ from mvd_pipeline.runs.probe import (
     episode_features,
     fit_and_score,
     format_table,
-    r2_by_group,
     view_subsets,
 )
+from mvd_pipeline.runs.ridge import r2_by_group
+
+pytestmark = pytest.mark.slow  # out of make test-fast: models filter whole episodes; mvd probe runs end to end
 
 VIEWS = ["a", "b"]
 
@@ -198,7 +200,7 @@ def tiny(tmp_path_factory) -> tuple[Path, Path]:
 
 
 def test_collect_names_the_state_dimensions(tiny):
-    from mvd_pipeline.data.writer import read_info
+    from mvd_pipeline.data.metadata import read_info
 
     feature = read_info(tiny[0])["features"]["observation.state"]
     assert feature["names"] == ["orientation.0", "orientation.1", "velocity.0"]
@@ -278,7 +280,7 @@ def test_mvd_probe_prints_the_table_and_writes_json_and_png(tiny, mvd, tmp_path)
 def test_mvd_probe_scores_every_episode_of_a_dataset_new_to_the_run(tiny, mvd, tmp_path):
     """No episode is held out from the run, so all are scored: each by a ridge fit on the others."""
     from mvd_pipeline.data.cache import EpisodeCache
-    from mvd_pipeline.data.writer import read_info
+    from mvd_pipeline.data.metadata import read_info
     from mvd_pipeline.runs.checkpoint import agent_from_checkpoint, load_checkpoint
     from mvd_pipeline.runs.probe import dataset_state_groups, read_states
     from mvd_pipeline.stages.collect import CollectConfig, collect

@@ -69,6 +69,7 @@ def test_views_are_one_typed_tuple_from_every_source(tmp_path):
         load_recipe("base", ["train.views=[1, 2]"])
 
 
+@pytest.mark.slow  # builds a wheel (about 9 s)
 def test_an_installed_package_finds_its_recipes(tmp_path):
     """A wheel (what `pip install .` installs) carries every recipe, and the package loads them from
     its own folder, not from a checkout."""
