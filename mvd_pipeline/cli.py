@@ -99,7 +99,7 @@ def collect(
         size=size,
         action_repeat=action_repeat,
         views=views,
-        command=shlex.join(["mvd", *sys.argv[1:]]),
+        command=_command(),
     )
     result = run_collect(cfg, show_progress=not quiet)
     typer.echo(

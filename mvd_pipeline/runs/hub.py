@@ -28,7 +28,7 @@ from mvd_pipeline.atomic import check_writable
 from mvd_pipeline.data.hub import PAPER, network_error, require_online
 from mvd_pipeline.data.location import is_repo_id, repo_id_of
 from mvd_pipeline.errors import UserError
-from mvd_pipeline.runs.checkpoint import FORMAT, list_checkpoints, load_checkpoint
+from mvd_pipeline.runs.checkpoint import FORMAT, Checkpoint, list_checkpoints, load_checkpoint
 
 MODEL_FORMAT = "mvd-model/1"  # config.json's tag: what tells an mvd model repository from any other
 LICENSE = "apache-2.0"  # mvd-pipeline's own
@@ -443,10 +443,9 @@ def model_card_text(run: Path, state: dict, repo_id: str, license: str, has_curv
 
 
 def build_model_folder(
-    run: Path, checkpoint: Path, target: Path, repo_id: str, with_optimizer: bool, license: str
+    run: Path, ckpt: Checkpoint, target: Path, repo_id: str, with_optimizer: bool, license: str
 ) -> list[str]:
     """Write the model repository's files into the empty folder `target`; returns their names."""
-    ckpt = load_checkpoint(checkpoint)  # a damaged checkpoint is one line here, before anything is written
     state = model_state(ckpt.state, with_optimizer)
     shutil.copyfile(ckpt.path / WEIGHTS, target / WEIGHTS)
     if with_optimizer:
@@ -476,11 +475,11 @@ def push_model(
     if not is_repo_id(repo_id):
         raise UserError(f"--repo-id {repo_id!r} is not of the form USER/NAME (letters, digits, '.', '_', '-')")
     run_dir, chosen = _choose_checkpoint(run, checkpoint)
-    load_checkpoint(chosen)  # a damaged checkpoint: one line, nothing written
+    ckpt = load_checkpoint(chosen)  # a damaged checkpoint: one line, nothing written
     if with_optimizer and not (chosen / TRAINING).is_file():
         raise UserError(f"{chosen} has no optimiser state ({TRAINING}); drop --with-optimizer")
     if dry_run is not None:
-        return _write_dry_run(run_dir, chosen, Path(dry_run), repo_id, with_optimizer, license)
+        return _write_dry_run(run_dir, ckpt, Path(dry_run), repo_id, with_optimizer, license)
     require_online(f"push {repo_id}")
     from huggingface_hub import HfApi, get_token
 
@@ -488,7 +487,7 @@ def push_model(
     if not token:
         raise UserError(f"cannot push {repo_id}: no Hugging Face token; run `hf auth login` or set HF_TOKEN")
     with tempfile.TemporaryDirectory(prefix="mvd-push-") as staging:
-        build_model_folder(run_dir, chosen, Path(staging), repo_id, with_optimizer, license)
+        build_model_folder(run_dir, ckpt, Path(staging), repo_id, with_optimizer, license)
         api = HfApi(token=token, library_name="mvd-pipeline", library_version=__version__)
         try:
             api.create_repo(repo_id=repo_id, repo_type="model", private=private, exist_ok=True)
@@ -506,7 +505,7 @@ def push_model(
     return f"https://huggingface.co/{repo_id}"
 
 
-def _write_dry_run(run: Path, checkpoint: Path, target: Path, repo_id: str, with_optimizer: bool, license: str) -> str:
+def _write_dry_run(run: Path, ckpt: Checkpoint, target: Path, repo_id: str, with_optimizer: bool, license: str) -> str:
     if target.exists() and (not target.is_dir() or any(target.iterdir())):
         raise UserError(f"--dry-run {target} exists and is not an empty folder; name a new folder")
     check_writable(target, "pass another --dry-run folder")
@@ -516,7 +515,7 @@ def _write_dry_run(run: Path, checkpoint: Path, target: Path, repo_id: str, with
     os.umask(umask)
     staging.chmod(0o777 & ~umask)  # a folder like any other, not mkdtemp's private one
     try:
-        files = build_model_folder(run, checkpoint, staging, repo_id, with_optimizer, license)
+        files = build_model_folder(run, ckpt, staging, repo_id, with_optimizer, license)
         if target.exists():
             target.rmdir()
         os.replace(staging, target)  # the whole folder appears at once

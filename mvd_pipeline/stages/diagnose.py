@@ -27,9 +27,9 @@ import torch
 from mvd_pipeline.envs import get_task_spec, make_env
 from mvd_pipeline.envs.experts import reacher_finger
 from mvd_pipeline.errors import UserError
-from mvd_pipeline.runs.checkpoint import agent_from_checkpoint, env_settings, load_checkpoint
+from mvd_pipeline.runs.checkpoint import agent_from_checkpoint, check_model_task, env_settings, load_checkpoint
 from mvd_pipeline.stages.agent_policy import AgentPolicy
-from mvd_pipeline.stages.evaluate import EVAL_SEED, check_task_views, evaluate_agent
+from mvd_pipeline.stages.evaluate import EVAL_SEED, evaluate_agent
 from mvd_pipeline.stages.policies import POLICIES, ExpertPolicy, check_policy, make_policy
 from mvd_pipeline.stages.rollout import play_episode
 
@@ -527,7 +527,7 @@ def diagnose(
         raise UserError(f"--what {what} needs a reacher task (a finger and a target), not {task!r}")
     checkpoint = load_checkpoint(run)
     views = list(checkpoint.state["dataset"]["views"])
-    check_task_views(task, views)
+    check_model_task(checkpoint, task, "diagnose on the task the model was trained for")
     horizon = horizon or DEFAULT_HORIZON.get(what)
     steps = steps or DEFAULT_STEPS.get(what)
     if what == "imagination":

@@ -37,6 +37,7 @@ from mvd_pipeline.errors import UserError
 from mvd_pipeline.image_size import IMAGE_SIZE
 from mvd_pipeline.progress import StepProgress, console
 from mvd_pipeline.runs.checkpoint import (
+    check_model_task,
     check_same_model,
     env_settings,
     latest_checkpoint,
@@ -56,7 +57,7 @@ from mvd_pipeline.stages.common import (
     progress_info,
     resolve_device,
 )
-from mvd_pipeline.stages.evaluate import check_task_views, evaluate_agent
+from mvd_pipeline.stages.evaluate import evaluate_agent
 from mvd_pipeline.stages.policies import RandomPolicy
 from mvd_pipeline.stages.rollout import play_episode
 
@@ -110,12 +111,7 @@ def _start(
         )
         return Learner(agent), views, {"env_steps": 0, "episodes": 0, "updates": 0}, None, []
     views = list(source.state["dataset"]["views"])
-    check_task_views(task, views)
-    if source.agent_description["action_dim"] != get_task_spec(task).action_dim:
-        raise UserError(
-            f"the checkpoint acts in {source.agent_description['action_dim']} dimensions but task "
-            f"{task!r} has {get_task_spec(task).action_dim}; finetune on the task it was trained for"
-        )
+    check_model_task(source, task, "finetune on the task it was trained for")
     # The model the recipe describes (a resumed run's own, or the pretrained run's recipe with this
     # command's values over it): its learning settings apply, its sizes must be the checkpoint's.
     described = source.agent_description
