@@ -67,6 +67,11 @@ class WorldModelConfig:
     contrastive_dim: int = 256  # width of the state and embedding projections scored by a dot product
     contrastive_scale: float = 1.0
     crop_pad: int = 4  # random-shift crop: pad by this many pixels (replicate), crop back
+    # "image": each image its own shift (DrQ, Dreaming). "sequence": one shift per sequence and view,
+    # held over its steps. A 4-pixel shift moves a frame more than a reacher's arm moves in a step, so
+    # with a shift per image the steps of one sequence are told apart by their shifts before their arms
+    # (issue 25); with one per sequence they differ only where their frames do.
+    crop_shift: str = "image"
     overshooting: int = 3  # K of eq. 5: NCE terms for k = 0..K (K = 0: one-step only); our choice
     overshooting_scale: float = 1.0  # weight of each k >= 1 term relative to k = 0
     # PoE only, which states anchor the k = 0 NCE term (the paper's Fig. 2 reads both ways): "fused"

@@ -110,16 +110,25 @@ class ConvDecoder(nn.Module):
         return self.net(x).contiguous()
 
 
-def random_shift(images: torch.Tensor, pad: int) -> torch.Tensor:
-    """Random-shift crop (DrQ-style): replicate-pad by `pad`, crop back at a random offset per image.
+def random_shift(images: torch.Tensor, pad: int, shift: torch.Tensor | None = None) -> torch.Tensor:
+    """Random-shift crop (DrQ-style): replicate-pad by `pad`, crop back at a random offset per image
+    (or at the given `shift` (N, 2) of (row, column) offsets in [-pad, pad], e.g. `sequence_shift`'s).
 
     Replicate padding is a clamped index, so each crop is one gather over the flattened pixels: the
     same crops as padding then gathering rows and columns, 4x faster (33 to 8 ms for 512 images).
     (N, C, H, W) in, same shape out.
     """
     n, c, h, w = images.shape
-    shift = torch.randint(0, 2 * pad + 1, (n, 2), device=images.device) - pad
+    if shift is None:
+        shift = torch.randint(0, 2 * pad + 1, (n, 2), device=images.device) - pad
     rows = (torch.arange(h, device=images.device)[None] + shift[:, :1]).clamp_(0, h - 1)  # (N, H)
     cols = (torch.arange(w, device=images.device)[None] + shift[:, 1:]).clamp_(0, w - 1)  # (N, W)
     index = (rows[:, :, None] * w + cols[:, None, :]).reshape(n, 1, h * w).expand(n, c, h * w)
     return images.reshape(n, c, h * w).gather(2, index).reshape(n, c, h, w)
+
+
+def sequence_shift(b: int, t: int, k: int, pad: int, device=None) -> torch.Tensor:
+    """(B*T*K, 2) offsets for images laid out (B, T, K): one offset per sequence and view (K), the same
+    at every step, so two steps of one sequence differ in their crops only where their frames do."""
+    shift = torch.randint(0, 2 * pad + 1, (b, 1, k, 2), device=device) - pad
+    return shift.expand(b, t, k, 2).reshape(b * t * k, 2)

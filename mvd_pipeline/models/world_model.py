@@ -19,7 +19,7 @@ from torch import nn
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.image_size import IMAGE_SIZE
 from mvd_pipeline.models.config import WorldModelConfig, resolved_free_nats
-from mvd_pipeline.models.encoder import MLP, ConvDecoder, ConvEncoder, images_to_float, random_shift
+from mvd_pipeline.models.encoder import MLP, ConvDecoder, ConvEncoder, images_to_float, random_shift, sequence_shift
 from mvd_pipeline.models.fusion import CATEGORICAL_RULES, check_view_mask
 from mvd_pipeline.models.objectives import ContrastiveHead, image_log_loss, same_episode
 from mvd_pipeline.models.rssm import RSSM
@@ -27,6 +27,7 @@ from mvd_pipeline.models.rssm import RSSM
 OBJECTIVES = ("reconstruction", "contrastive", "multiview_contrastive")
 FUSIONS = ("stack", "poe")
 NCE_ANCHORS = ("fused", "per_view", "both")
+CROP_SHIFTS = ("image", "sequence")
 
 
 class WorldModel(nn.Module):
@@ -38,6 +39,7 @@ class WorldModel(nn.Module):
             ("objective", c.objective, OBJECTIVES),
             ("view_fusion", c.view_fusion, FUSIONS),
             ("nce_anchor", c.nce_anchor, NCE_ANCHORS),
+            ("crop_shift", c.crop_shift, CROP_SHIFTS),
             ("categorical_fusion", c.categorical_fusion, CATEGORICAL_RULES),
         ):
             if value not in known:
@@ -166,7 +168,8 @@ class WorldModel(nn.Module):
         x = self.encoder_input(images, view_mask)
         n = x.shape[0]  # b * t (stacked) or b * t * v (PoE)
         if self.contrastive:
-            crops = random_shift(x, c.crop_pad)
+            shift = sequence_shift(b, t, self.experts, c.crop_pad, device) if c.crop_shift == "sequence" else None
+            crops = random_shift(x, c.crop_pad, shift)
             embed_all = self.encoder(torch.cat([x, crops]))  # one batched pass for both
             embed, crop_embed = embed_all[:n], embed_all[n:]
         else:

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 import torch.nn.functional as F
 
-from mvd_pipeline.models.encoder import random_shift
+from mvd_pipeline.models.encoder import random_shift, sequence_shift
 
 
 def test_random_shift_is_a_replicate_padded_crop_at_the_drawn_offset():
@@ -19,3 +20,29 @@ def test_random_shift_is_a_replicate_padded_crop_at_the_drawn_offset():
     for i, (dy, dx) in enumerate(offsets.tolist()):
         assert torch.equal(crops[i], padded[i, :, dy : dy + 16, dx : dx + 16])
     assert len({tuple(o) for o in offsets.tolist()}) > 1  # the offsets differ, so the test can see a wrong one
+
+
+def test_sequence_shift_holds_one_offset_per_sequence_and_view_over_its_steps():
+    b, t, k, pad = 3, 5, 2, 4
+    frames = torch.rand(b, 1, k, 3, 16, 16).expand(b, t, k, 3, 16, 16)  # a still scene in every sequence
+    torch.manual_seed(0)
+    shift = sequence_shift(b, t, k, pad)
+    crops = random_shift(frames.reshape(b * t * k, 3, 16, 16), pad, shift).reshape(b, t, k, 3, 16, 16)
+    assert torch.equal(crops, crops[:, :1].expand_as(crops))  # the same crop at every step
+    offsets = shift.reshape(b, t, k, 2)[:, 0]
+    assert len({tuple(o) for o in offsets.reshape(-1, 2).tolist()}) > 1  # but not across sequences and views
+    assert offsets.abs().max() <= pad
+    per_image = random_shift(frames.reshape(b * t * k, 3, 16, 16), pad).reshape(b, t, k, 3, 16, 16)
+    assert not torch.equal(per_image, per_image[:, :1].expand_as(per_image))  # the default differs per image
+
+
+def test_unknown_crop_shift_in_a_recipe_is_a_user_error():
+    from helpers_models import tiny_config
+
+    from mvd_pipeline.errors import UserError
+    from mvd_pipeline.models import build_agent
+
+    config = tiny_config()
+    config.world_model.crop_shift = "frame"
+    with pytest.raises(UserError, match="crop_shift 'frame'; known: image, sequence"):
+        build_agent("mvdreamingv2", 2, 2, 16, config)
