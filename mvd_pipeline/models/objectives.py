@@ -196,28 +196,42 @@ class ContrastiveHead(nn.Module):
         )
         return loss.mean(), accuracy.mean()
 
-    def loss(self, feat, crop_embed, action, is_first, target_mask=None, within_sequence=False):
-        """feat (B, T, F); crop_embed (B, T, V, E); target_mask (B, T, V) or None.
+    def project(self, feat, crop_embed, action, is_first):
+        """feat (B, T, F); crop_embed (B, T, V, E) -> (anchors (K+1, B*T, P), their validity (K+1, B*T),
+        targets (B*T, V, P)): what `score` compares, computed once for any number of its terms."""
+        b, t, v = crop_embed.shape[:3]
+        anchors, valid = self.overshoot(self.state_proj(feat), action, is_first)
+        kk = anchors.shape[0]
+        return (
+            anchors.reshape(kk, b * t, -1),
+            valid.reshape(kk, b * t),
+            self.embed_proj(crop_embed).reshape(b * t, v, -1),
+        )
+
+    def score(self, projected, b, t, target_mask=None, within_sequence=False):
+        """InfoNCE per k of `project`'s output for a batch of B sequences of T steps; target_mask (B, T, V).
         within_sequence: the negatives are the other steps of the anchor's own sequence only.
         Returns (loss per k (K+1,), accuracy per k (K+1,))."""
-        b, t, v = crop_embed.shape[:3]
-        states = self.state_proj(feat)
-        targets = self.embed_proj(crop_embed).reshape(b * t, v, -1)
-        anchors, valid = self.overshoot(states, action, is_first)
-        kk = anchors.shape[0]
-        excluded = neighbours(b, t, self.exclude_window, crop_embed.device)
+        anchors, valid, targets = projected
+        device = targets.device
+        excluded = neighbours(b, t, self.exclude_window, device)
         if within_sequence:
-            others = other_sequences(b, t, crop_embed.device)
+            others = other_sequences(b, t, device)
             excluded = others if excluded is None else excluded | others
         return multiview_info_nce(
-            anchors.reshape(kk, b * t, -1),
+            anchors,
             targets,
-            None if target_mask is None else target_mask.reshape(b * t, v),
-            None if kk == 1 else valid.reshape(kk, b * t),
+            None if target_mask is None else target_mask.reshape(b * t, -1),
+            None if anchors.shape[0] == 1 else valid,
             standardize=self.standardize,
             excluded=excluded,
             temperature=self.temperature,
         )
+
+    def loss(self, feat, crop_embed, action, is_first, target_mask=None, within_sequence=False):
+        """feat (B, T, F); crop_embed (B, T, V, E); target_mask (B, T, V) or None: `score` of `project`."""
+        b, t = crop_embed.shape[:2]
+        return self.score(self.project(feat, crop_embed, action, is_first), b, t, target_mask, within_sequence)
 
 
 def image_log_loss(pred: torch.Tensor, target: torch.Tensor, views: int, mask: torch.Tensor | None = None):

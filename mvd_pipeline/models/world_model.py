@@ -223,7 +223,9 @@ class WorldModel(nn.Module):
             # arm resting on its target) the NCE sits at chance for hundreds of updates; the expectation
             # carries the image signal from the first update.
             nce_feat = feat if c.nce_state == "sample" else self.feat(h, latent.expectation(post))
-            nce, accuracy = self.contrastive_head.loss(nce_feat, crop_embed, action, is_first, mask)
+            head = self.contrastive_head
+            projected = head.project(nce_feat, crop_embed, action, is_first)
+            nce, accuracy = head.score(projected, b, t, mask)
             metrics["nce"] = nce[0]
             metrics["nce_accuracy"] = accuracy[0]
             nce_loss = nce[0]
@@ -232,7 +234,7 @@ class WorldModel(nn.Module):
                     h.unsqueeze(2).expand(-1, -1, self.experts, -1),
                     latent.sample(self.rssm.expert_posteriors(h, embed)),
                 )
-                view_nce, view_accuracy = self.contrastive_head.per_view_loss(view_feat, crop_embed, mask)
+                view_nce, view_accuracy = head.per_view_loss(view_feat, crop_embed, mask)
                 metrics["nce_per_view"] = view_nce
                 metrics["nce_per_view_accuracy"] = view_accuracy
                 nce_loss = view_nce if c.nce_anchor == "per_view" else 0.5 * (nce_loss + view_nce)
@@ -241,9 +243,7 @@ class WorldModel(nn.Module):
                 metrics["nce_accuracy_overshoot"] = accuracy[-1]  # at the farthest distance K
                 nce_loss = nce_loss + c.overshooting_scale * nce[1:].sum()
             if c.nce_sequence_scale > 0:
-                within, within_accuracy = self.contrastive_head.loss(
-                    nce_feat, crop_embed, action, is_first, mask, within_sequence=True
-                )
+                within, within_accuracy = head.score(projected, b, t, mask, within_sequence=True)
                 metrics["nce_within_sequence"] = within[0]
                 metrics["nce_within_sequence_accuracy"] = within_accuracy[0]
                 nce_loss = nce_loss + c.nce_sequence_scale * (within[0] + c.overshooting_scale * within[1:].sum())
