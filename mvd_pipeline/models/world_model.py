@@ -167,13 +167,14 @@ class WorldModel(nn.Module):
                 check_view_mask(view_mask)
         x = self.encoder_input(images, view_mask)
         n = x.shape[0]  # b * t (stacked) or b * t * v (PoE)
-        if self.contrastive:
+        if self.contrastive and c.crop_pad > 0:
             shift = sequence_shift(b, t, self.experts, c.crop_pad, device) if c.crop_shift == "sequence" else None
             crops = random_shift(x, c.crop_pad, shift)
             embed_all = self.encoder(torch.cat([x, crops]))  # one batched pass for both
             embed, crop_embed = embed_all[:n], embed_all[n:]
         else:
             embed = self.encoder(x)
+            crop_embed = embed  # no crop: the positive is the image the posterior saw, encoded once
         embed = embed.reshape(b, t, self.experts, -1)
         mask = self.expert_mask(view_mask)
         fusion_mask = (

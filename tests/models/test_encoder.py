@@ -46,3 +46,32 @@ def test_unknown_crop_shift_in_a_recipe_is_a_user_error():
     config.world_model.crop_shift = "frame"
     with pytest.raises(UserError, match="crop_shift 'frame'; known: image, sequence"):
         build_agent("mvdreamingv2", 2, 2, 16, config)
+
+
+def test_without_crops_the_images_are_encoded_once_and_the_loss_is_the_two_pass_one(monkeypatch):
+    from helpers_models import random_batch, tiny_config
+
+    from mvd_pipeline.models import build_agent, world_model
+
+    batch = random_batch(v=2)
+
+    def loss_and_grads(crop_pad):
+        config = tiny_config()
+        config.world_model.crop_pad = crop_pad
+        torch.manual_seed(0)
+        wm = build_agent("mvdreamingv2", 2, 2, 16, config).world_model
+        calls = []
+        wm.encoder.register_forward_hook(lambda module, inputs, output: calls.append(inputs[0].shape[0]))
+        torch.manual_seed(1)
+        loss = wm.loss(batch)[0]
+        loss.backward()
+        return loss.detach(), [p.grad.clone() for p in wm.encoder.parameters()], sum(calls)
+
+    once, grads_once, encoded_once = loss_and_grads(0)
+    monkeypatch.setattr(world_model, "random_shift", lambda x, pad, shift=None: x)  # a crop that moves nothing
+    twice, grads_twice, encoded_twice = loss_and_grads(1)
+    images = batch["images"].shape[0] * batch["images"].shape[1] * 2  # sequences x steps x views
+    assert (encoded_once, encoded_twice) == (images, 2 * images)
+    torch.testing.assert_close(once, twice)
+    for a, b in zip(grads_once, grads_twice, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
