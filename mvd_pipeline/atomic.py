@@ -8,6 +8,8 @@ import json
 import os
 from pathlib import Path
 
+from mvd_pipeline.errors import UserError
+
 
 @contextlib.contextmanager
 def replacing(path: Path):
@@ -42,8 +44,6 @@ def write_json_atomic(path: Path, data) -> Path:
 def check_writable(path: Path, fix: str) -> None:
     """A UserError unless `path` can be created (its nearest existing folder is writable): checked
     before the work that would end in writing it, so bad input costs nothing. `fix`: what to do."""
-    from mvd_pipeline.errors import UserError
-
     path = Path(path)
     parent = next(p for p in [path.parent, *path.parent.parents] if p.exists())
     if not os.access(parent, os.W_OK | os.X_OK):
@@ -52,7 +52,7 @@ def check_writable(path: Path, fix: str) -> None:
 
 def save_figure_atomic(fig, path: Path, dpi: int = 110) -> Path:
     """A matplotlib figure as a PNG (or whatever `path`'s suffix says); the figure is closed."""
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # lazy: ~0.8-1.3 s (measured); this base module is imported by the CLI
 
     with replacing(path) as tmp:
         fig.savefig(tmp, dpi=dpi)

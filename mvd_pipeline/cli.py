@@ -1,5 +1,9 @@
 """The `mvd` command line: thin wrappers that parse, call one stage function and print the result."""
 
+# lazy: each command imports its stage when it runs. A stage loads torch and lerobot: importing every
+# command's modules here would take `mvd --help` from ~0.4 s to ~2.9 s (measured 2026-12-18 on a loaded
+# 2-core AMD EPYC, docs/design.md "Imports"). What is imported at the top stays light (no torch, no simulator).
+
 from __future__ import annotations
 
 import functools
@@ -10,10 +14,15 @@ from typing import Annotated
 
 import typer
 
+from mvd_pipeline.atomic import check_writable, write_json_atomic
+from mvd_pipeline.envs import TASKS
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.image_size import IMAGE_SIZE
+from mvd_pipeline.runs.plots import plot_run
 from mvd_pipeline.signals import interrupted_exit_code, stop_on_sigterm
 from mvd_pipeline.stages.policies import SEGMENT_STEPS
+from mvd_pipeline.stages.reproduce.__main__ import main as run_reproduce
+from mvd_pipeline.views import parse_views
 
 app = typer.Typer(
     add_completion=False,
@@ -200,8 +209,6 @@ def _recipe(
 def _views_option(help: str):
     """`--views a,b` parsed once into tuple[str, ...] (None when not given). The annotation is
     `object` because typer cannot declare a tuple-valued single option; the parser gives the type."""
-    from mvd_pipeline.views import parse_views
-
     return Annotated[object, typer.Option(parser=parse_views, metavar="A,B", help=help)]
 
 
@@ -482,7 +489,6 @@ def diagnose(
     device: Annotated[str, typer.Option(help="cpu or cuda.")] = "cpu",
 ):
     """Where the world model is wrong: one diagnostic of a trained agent, measured against the simulator."""
-    from mvd_pipeline.atomic import check_writable, write_json_atomic
     from mvd_pipeline.runs.probe import json_safe
     from mvd_pipeline.stages.diagnose import diagnose as run_diagnose
     from mvd_pipeline.stages.diagnose import format_report
@@ -516,8 +522,6 @@ def plot(
     out: Annotated[Path | None, typer.Option(help="PNG path [default: RUN/curves.png for one run].")] = None,
 ):
     """Draw learning curves (losses, NCE and its accuracy, returns) from metrics.jsonl, one line per run."""
-    from mvd_pipeline.runs.plots import plot_run
-
     typer.echo(plot_run(runs, out))
 
 
@@ -525,8 +529,6 @@ def plot(
 @_one_line_errors
 def tasks():
     """List the tasks with their cameras, action size and control rate."""
-    from mvd_pipeline.envs import TASKS
-
     for spec in TASKS.values():
         typer.echo(
             f"{spec.name:16s} views={','.join(spec.default_views):22s} (all: {','.join(spec.views)}) "
@@ -540,8 +542,6 @@ def tasks():
 )
 def reproduce(ctx: typer.Context):
     """Run Table 1's cells under a profile and write its tables and figures (`mvd reproduce --help`)."""
-    from mvd_pipeline.stages.reproduce.__main__ import main as run_reproduce
-
     raise typer.Exit(code=run_reproduce(list(ctx.args)))  # its own parser reads each option once
 
 

@@ -12,6 +12,7 @@ cores to their parent, die with it, and hand it their messages and errors.
 
 from __future__ import annotations
 
+import ctypes
 import os
 import queue
 import signal
@@ -68,8 +69,6 @@ def die_with_parent(signum: int) -> None:
     if not sys.platform.startswith("linux"):
         return
     try:
-        import ctypes
-
         PR_SET_PDEATHSIG = 1
         ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signum), 0, 0, 0)
     except (OSError, AttributeError):

@@ -305,6 +305,7 @@ class EpisodeCache:
     def _decode_into(
         cls, directory: Path, manifest: dict, source: DatasetSource, size: int, progress: bool, first: int
     ) -> None:
+        # lazy: rich (with mvd_pipeline.progress) costs ~0.1-0.4 s (measured); only a (re)build draws a bar
         from rich.progress import (
             BarColumn,
             MofNCompleteColumn,

@@ -116,6 +116,8 @@ def _fingerprint_columns(columns: list[str], views: list[str]) -> list[str]:
 
 
 def read_source(path: Path, views: list[str] | None, image_size: int) -> DatasetSource:
+    # lazy: pyarrow costs ~0.1-0.5 s beyond this module's imports (measured); stages.agent_policy and runs.probe
+    # import this module for to_square and the error text without reading any parquet
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -196,7 +198,7 @@ def corrupt_file_error(file: Path, error: BaseException) -> UserError:
 
 def to_square(frames_hwc: np.ndarray, size: int) -> np.ndarray:
     """(L, H, W, 3) uint8 -> (L, S, S, 3): centre-crop to square if needed, then cv2 INTER_AREA to S."""
-    import cv2
+    import cv2  # lazy: ~0.1-0.2 s (measured); only frames of another size are resized
 
     _, h, w, _ = frames_hwc.shape
     if h != w:
@@ -212,7 +214,7 @@ def to_square(frames_hwc: np.ndarray, size: int) -> np.ndarray:
 
 def column_array(column, length: int) -> np.ndarray:
     """A parquet column as (length, k): lerobot stores (1,)-shaped features as scalars, others as lists."""
-    import pyarrow as pa
+    import pyarrow as pa  # lazy: as read_source's
     import pyarrow.compute as pc
 
     if isinstance(column, pa.ChunkedArray):
@@ -246,7 +248,7 @@ class EpisodeReader:
 
     def close(self) -> None:
         self._decode_pool.shutdown(wait=True)
-        try:
+        try:  # lazy: lerobot's video decoding costs ~3 s beyond torch (measured)
             from lerobot.datasets.video_utils import _default_decoder_cache
 
             _default_decoder_cache.clear()  # lerobot keeps decoders (and their files) open otherwise
@@ -264,7 +266,7 @@ class EpisodeReader:
 
     def _rows(self, ep: int):
         """The rows of episode `ep` as one pyarrow table (streaming through its data file)."""
-        import pyarrow as pa
+        import pyarrow as pa  # lazy: as read_source's
         import pyarrow.compute as pc
         import pyarrow.parquet as pq
 
@@ -322,7 +324,7 @@ class EpisodeReader:
     def _video_chunks(self, ep: int, view: str, timestamps: np.ndarray):
         """(n, H, W, 3) uint8 pieces of one episode's frames, decoded by lerobot (all timestamps of a
         piece at once), so that a long episode of large frames is never whole in RAM."""
-        from lerobot.datasets.video_utils import decode_video_frames
+        from lerobot.datasets.video_utils import decode_video_frames  # lazy: as close()'s
 
         key = image_key(view)
         meta = self.source.episodes[ep]
@@ -345,7 +347,7 @@ class EpisodeReader:
             yield frames.numpy().transpose(0, 2, 3, 1)  # lerobot gives (n, 3, H, W)
 
     def _png_chunks(self, file: Path, table, view: str):
-        import datasets
+        import datasets  # lazy: ~1.2 s beyond torch (measured); PNG-stored datasets only
 
         decoder = datasets.Image()  # the feature lerobot's hf_dataset decodes image columns with
         column = table.column(image_key(view))
@@ -409,7 +411,7 @@ class EpisodeReader:
 
     def read_rows_only(self, ep: int) -> tuple[np.ndarray, np.ndarray]:
         """Actions and rewards of episode `ep` (no image decoding): used to recognise appended episodes."""
-        import pyarrow.parquet as pq
+        import pyarrow.parquet as pq  # lazy: as read_source's
 
         meta = self.source.episodes[ep]
         file = self.source.path / self.source.info["data_path"].format(

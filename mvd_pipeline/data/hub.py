@@ -11,6 +11,8 @@ import json
 import os
 from pathlib import Path
 
+from huggingface_hub import constants
+
 from mvd_pipeline.atomic import write_json_atomic
 from mvd_pipeline.data.features import views_of
 from mvd_pipeline.data.location import dataset_path, is_repo_id, local_dataset, local_dataset_at
@@ -65,7 +67,7 @@ def _noise_text(run: dict) -> str:
 
 
 def _task_strings(path: Path) -> list[str]:
-    import pandas as pd
+    import pandas as pd  # lazy: pandas costs ~0.8-1 s beyond torch (measured); only the dataset card needs it
 
     tasks_file = path / "meta" / "tasks.parquet"
     if not tasks_file.is_file():
@@ -74,8 +76,6 @@ def _task_strings(path: Path) -> list[str]:
 
 
 def require_online(action: str) -> None:
-    from huggingface_hub import constants
-
     if constants.HF_HUB_OFFLINE:
         raise UserError(
             f"cannot {action}: the Hub is offline (HF_HUB_OFFLINE=1); unset HF_HUB_OFFLINE "
@@ -101,6 +101,7 @@ def push_dataset(root: Path | str, repo_id: str, private: bool = False) -> str:
         )
     check_metadata(path)  # before any network: a damaged file is named here, not deep in lerobot
     require_online(f"push {repo_id}")
+    # lazy: huggingface_hub's API ~0.5-1 s (measured), lerobot's dataset ~5 s beyond torch; tests patch get_token
     from huggingface_hub import get_token
 
     if not get_token():
@@ -133,7 +134,7 @@ def pull_dataset(repo_id: str, root: Path | str = "datasets") -> Path:
     if path.exists():
         raise UserError(f"{path} exists but is not a LeRobot dataset; remove it or choose another --root")
     require_online(f"pull {repo_id}")
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset  # lazy: as push_dataset's
 
     staging = sidecar(path, "pull")
     try:

@@ -68,6 +68,7 @@ def check_metadata(path: Path) -> None:
     """Every metadata file lerobot reads when it opens the dataset at `path` (info.json, stats.json,
     tasks.parquet, episodes/*/*.parquet) parses; else one UserError naming the file and the fix. A dataset
     with a half-written session is left to the writer, whose recovery restores these files first."""
+    # lazy: pyarrow costs ~0.4 s (measured) and this light module is imported where no parquet is read
     import pyarrow as pa
     import pyarrow.parquet as pq
 

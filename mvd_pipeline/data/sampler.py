@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import queue
 import threading
+import time
 import warnings
 from collections.abc import Iterator
 
@@ -300,8 +301,6 @@ def time_one_batch(sampler: SequenceSampler, batches: int = 20) -> float:
 
     For the pretrain benchmark (the sampler's share of one training step).
     """
-    import time
-
     sampler.sample()
     start = time.perf_counter()
     for _ in range(batches):

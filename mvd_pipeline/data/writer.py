@@ -29,6 +29,7 @@ import multiprocessing as mp
 import os
 import shutil
 import signal
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -212,6 +213,8 @@ class DatasetWriter:
     # -- sessions ----------------------------------------------------------------------------
 
     def _begin(self) -> None:
+        # lazy: lerobot.datasets.lerobot_dataset costs ~5 s beyond torch (measured); only the writer's
+        # session needs it, and this module is imported by every stage
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
         if is_lerobot_dataset(self.path):
@@ -311,11 +314,9 @@ def _quiet_encoders() -> None:
     os.close(devnull)
     os.environ.setdefault("SVT_LOG", "1")
     os.environ.setdefault("HF_DATASETS_DISABLE_PROGRESS_BARS", "1")  # per-episode "Map" bars
-    import warnings
-
     # lerobot re-enables the bars after each episode; with the variable set, datasets warns instead.
     warnings.filterwarnings("ignore", message="Cannot enable progress bars")
-    try:
+    try:  # lazy: optional here, and only the writer's own child process needs it
         import av.logging
 
         av.logging.set_level(av.logging.ERROR)

@@ -207,6 +207,8 @@ def make_env(
     seed = _check_int("seed", seed, 0, 2**32 - 1)
     views = resolve_views(spec, views)
     kwargs = dict(size=size, action_repeat=action_repeat, seed=seed, views=views, episode_steps=episode_steps)
+    # lazy: one simulator per process: dm_control and robosuite must not share an EGL process, and they cost
+    # ~1.4 s and ~2.2 s to import (measured); `mvd tasks` and the task specs load neither
     if spec.simulator == "dm_control":
         from mvd_pipeline.envs.dmc import make_dmc_env
 

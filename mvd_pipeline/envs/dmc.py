@@ -23,6 +23,8 @@ rewards are summed over the action-repeat substeps; DMC tasks never terminate, o
 from __future__ import annotations
 
 import numpy as np
+from dm_control.rl import control
+from dm_control.suite import pendulum, reacher
 
 from mvd_pipeline.envs.base import SimulatorEnvBase, StepResult, TaskSpec
 from mvd_pipeline.envs.rendering import CameraRenderer, blind
@@ -52,18 +54,12 @@ def _fmt(values) -> str:
 
 
 def _build_reacher(seed: int):
-    from dm_control.rl import control
-    from dm_control.suite import reacher
-
     physics = reacher.Physics.from_xml_string(*reacher.get_model_and_assets())
     task = reacher.Reacher(target_size=reacher._BIG_TARGET, random=seed)  # reacher-easy
     return control.Environment(physics, task, time_limit=float("inf"))
 
 
 def _build_pendulum(seed: int):
-    from dm_control.rl import control
-    from dm_control.suite import pendulum
-
     xml, assets = pendulum.get_model_and_assets()
     xml = xml.decode() if isinstance(xml, bytes) else xml
     cameras = "".join(

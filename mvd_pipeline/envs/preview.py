@@ -13,14 +13,14 @@ import argparse
 from pathlib import Path
 
 import numpy as np
+from PIL import Image
 
+from mvd_pipeline.envs import make_env
 from mvd_pipeline.image_size import IMAGE_SIZE
 
 
 def contact_sheet(task: str, *, views=None, size: int = IMAGE_SIZE, steps: int = 40, every: int = 10, seed: int = 0):
     """(rows = views, columns = steps 0, every, 2*every, ...) uint8 image of the task's frames."""
-    from mvd_pipeline.envs import make_env
-
     env = make_env(task, size=size, seed=seed, views=views, episode_steps=max(steps, 1))
     try:
         rng = np.random.default_rng(seed)
@@ -35,10 +35,6 @@ def contact_sheet(task: str, *, views=None, size: int = IMAGE_SIZE, steps: int =
 
 
 def main(argv=None) -> Path:
-    from PIL import Image
-
-    import mvd_pipeline  # noqa: F401  (MUJOCO_GL before mujoco)
-
     p = argparse.ArgumentParser(description="Save a PNG of a task's camera views over time.")
     p.add_argument("task")
     p.add_argument("--out", type=Path)

@@ -17,6 +17,7 @@ import ctypes
 import weakref
 from collections.abc import Sequence
 
+import mujoco  # mvd_pipeline/__init__.py has set MUJOCO_GL; only the simulator modules import this one
 import numpy as np
 
 # Small but non-zero: shadows help depth perception (the pendulum's bob above the floor, the cube on
@@ -55,8 +56,6 @@ def look_at(pos: Sequence[float], target: Sequence[float], up: Sequence[float] =
 
 
 def _mat2quat(rot: np.ndarray) -> np.ndarray:
-    import mujoco
-
     quat = np.zeros(4)
     mujoco.mju_mat2Quat(quat, np.ascontiguousarray(rot).reshape(-1))
     return quat
@@ -81,8 +80,6 @@ class CameraRenderer:
         hide_geom_groups: Sequence[int] = (),
         reflections: bool = True,
     ):
-        import mujoco
-
         self._mujoco = mujoco
         missing = [c for c in cameras if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, c) < 0]
         if missing:

@@ -26,7 +26,12 @@ State = `robot0_proprio-state` (43) + `object-state` (10) = 53 floats.
 
 from __future__ import annotations
 
+import xml.etree.ElementTree as ET
+
 import numpy as np
+import robosuite.macros as macros
+from robosuite import load_composite_controller_config
+from robosuite.environments.manipulation.lift import Lift
 
 from mvd_pipeline.envs.base import SimulatorEnvBase, StepResult, TaskSpec
 from mvd_pipeline.envs.rendering import CameraRenderer, look_at
@@ -45,41 +50,26 @@ _CAMERAS = {
 CONTROL_FREQ = 20
 _COLLISION_GEOM_GROUP = 0  # robosuite draws visual meshes from group 1 and hides collision group 0
 
-_lift_class = None
 
+class MVDLift(Lift):
+    """A Lift subclass that adds the cameras to the XML before it is compiled."""
 
-def _make_lift_class():
-    """A Lift subclass that adds the cameras to the XML before it is compiled (built lazily)."""
-    global _lift_class
-    if _lift_class is not None:
-        return _lift_class
-    import xml.etree.ElementTree as ET
-
-    from robosuite.environments.manipulation.lift import Lift
-
-    class MVDLift(Lift):
-        def _load_model(self):
-            super()._load_model()
-            for _view, (name, pos, target, fovy) in _CAMERAS.items():
-                xyaxes, _quat = look_at(pos, target)
-                attrs = {
-                    "name": name,
-                    "mode": "fixed",
-                    "pos": " ".join(f"{v:.6g}" for v in pos),
-                    "xyaxes": " ".join(f"{v:.6g}" for v in xyaxes),
-                    "fovy": f"{fovy:g}",
-                }
-                self.model.worldbody.append(ET.Element("camera", attrs))
-
-    _lift_class = MVDLift
-    return MVDLift
+    def _load_model(self):
+        super()._load_model()
+        for _view, (name, pos, target, fovy) in _CAMERAS.items():
+            xyaxes, _quat = look_at(pos, target)
+            attrs = {
+                "name": name,
+                "mode": "fixed",
+                "pos": " ".join(f"{v:.6g}" for v in pos),
+                "xyaxes": " ".join(f"{v:.6g}" for v in xyaxes),
+                "fovy": f"{fovy:g}",
+            }
+            self.model.worldbody.append(ET.Element("camera", attrs))
 
 
 class LiftMultiViewEnv(SimulatorEnvBase):
     def __init__(self, spec: TaskSpec, *, size: int, action_repeat: int, seed: int, views, episode_steps: int):
-        import robosuite.macros as macros
-        from robosuite import load_composite_controller_config
-
         macros.IMAGE_CONVENTION = "opencv"  # only matters to robosuite's own renderer; kept upright
         self.spec = spec
         self.views = tuple(views)
@@ -89,7 +79,7 @@ class LiftMultiViewEnv(SimulatorEnvBase):
         controller = load_composite_controller_config(controller="BASIC", robot="Panda")
         self._rng_state = np.random.RandomState(seed).get_state()
         self._env = self._with_own_rng(
-            lambda: _make_lift_class()(
+            lambda: MVDLift(
                 robots="Panda",
                 controller_configs=controller,
                 reward_shaping=True,

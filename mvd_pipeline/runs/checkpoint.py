@@ -6,42 +6,40 @@ Layout of one checkpoint (`RUN/checkpoints/step-000001000/`):
   state.json             format tag, step counters, the agent's description (method, sizes, views),
                          the recipe, the dataset id, optimiser hyperparameters, the sampler RNG
 A checkpoint is written into a temp folder and renamed into place, so a kill never leaves a
-half-written one; the newest `keep` are kept.
+half-written one; the newest `keep` are kept. Reading one folder as it is lives in `runs/checkpoint_folder.py`
+(re-exported here); what is added here is that a run may also be a Hub model `USER/NAME[@revision]`
+(`runs.hub.resolve_run`).
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import os
 import shutil
-from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 
+from mvd_pipeline.envs import get_task_spec
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.locks import hold_exclusive
-
-FORMAT = "mvd-checkpoint/1"
-_PREFIX = "step-"
-
-
-@dataclass
-class Checkpoint:
-    path: Path
-    state: dict  # state.json
-    model: dict[str, torch.Tensor]
-    training: dict[str, torch.Tensor]
-
-    @property
-    def step(self) -> int:
-        return int(self.state["step"])
-
-    @property
-    def agent_description(self) -> dict:
-        return self.state["agent"]
+from mvd_pipeline.models import agent_config_from_dict, build_agent
+from mvd_pipeline.runs.checkpoint_folder import (  # re-exported: the names every caller imports from here
+    FORMAT,
+    PREFIX,
+    Checkpoint,
+    find_checkpoint,
+    latest_checkpoint,
+    list_checkpoints,
+    local_checkpoint,
+    read_checkpoint,
+    read_state,
+)
+from mvd_pipeline.runs.hub import resolve_run
+from mvd_pipeline.views import check_views
 
 
 def _split_optimizer(name: str, state: dict, tensors: dict[str, torch.Tensor]) -> dict:
@@ -69,7 +67,7 @@ def save_checkpoint(run_dir: Path, step: int, learner, extra: dict, keep: int = 
     """Write `RUN/checkpoints/step-N/` atomically; prune all but the newest `keep`."""
     root = Path(run_dir) / "checkpoints"
     root.mkdir(parents=True, exist_ok=True)
-    final = root / f"{_PREFIX}{step:09d}"
+    final = root / f"{PREFIX}{step:09d}"
     tmp = root / f".{final.name}.tmp-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
@@ -86,20 +84,6 @@ def save_checkpoint(run_dir: Path, step: int, learner, extra: dict, keep: int = 
     for old in list_checkpoints(run_dir)[:-keep]:
         shutil.rmtree(old)
     return final
-
-
-def list_checkpoints(run_dir: Path) -> list[Path]:
-    root = Path(run_dir) / "checkpoints"
-    if not root.is_dir():
-        return []
-    return sorted(
-        p for p in root.iterdir() if p.is_dir() and p.name.startswith(_PREFIX) and (p / "state.json").is_file()
-    )
-
-
-def latest_checkpoint(run_dir: Path) -> Path | None:
-    found = list_checkpoints(run_dir)
-    return found[-1] if found else None
 
 
 def resume_point(run_dir: Path, resume: bool) -> Path | None:
@@ -136,10 +120,10 @@ def stored_recipe(run: Path | str, hub: bool = False) -> dict | None:
     """The recipe (`Recipe.to_dict()`) stored with a checkpoint, or with a run's newest one; None for a
     run before its first checkpoint. `hub`: `run` may also be a Hub model USER/NAME[@revision] (finetune
     --from; a resumed --out is always local)."""
-    newest = _find_checkpoint(_local(run) if hub else Path(run))
+    newest = find_checkpoint(resolve_run(run) if hub else Path(run))
     if newest is None:
         return None
-    state = _read_state(newest)  # the weights are not needed to read the recipe
+    state = read_state(newest)  # the weights are not needed to read the recipe
     if "recipe" not in state:
         raise UserError(
             f"{newest} stores no recipe, so it cannot tell what the run was made with; "
@@ -151,8 +135,6 @@ def stored_recipe(run: Path | str, hub: bool = False) -> dict | None:
 def env_settings(checkpoint: Checkpoint, task: str) -> dict:
     """How to build `task`'s environment for this model: at the image size it was trained at, and with
     the action repeat of its data (a finetune run's own env, else the training dataset's fps)."""
-    from mvd_pipeline.envs import get_task_spec
-
     repeat = checkpoint.state.get("env", {}).get("action_repeat")
     fps = checkpoint.state.get("dataset", {}).get("fps")
     if repeat is None and fps:
@@ -160,56 +142,14 @@ def env_settings(checkpoint: Checkpoint, task: str) -> dict:
     return {"size": int(checkpoint.agent_description["image_size"]), "action_repeat": repeat}
 
 
-def _find_checkpoint(path: Path) -> Path | None:
-    """`path` if it is a checkpoint folder, else a run folder's newest checkpoint (None before its first)."""
-    return path if (path / "state.json").is_file() else latest_checkpoint(path)
-
-
-def _local(spec: Path | str) -> Path:
-    """`spec` as a local folder: itself when it exists, else a Hub model `USER/NAME[@revision]` fetched into
-    huggingface_hub's cache (`runs.hub.resolve_run`, the one resolver)."""
-    if Path(spec).expanduser().exists():
-        return Path(spec).expanduser()
-    from mvd_pipeline.runs.hub import resolve_run
-
-    return resolve_run(spec)
-
-
 def resolve_checkpoint(path: Path | str) -> Path:
     """A checkpoint folder, a run folder (its newest checkpoint), a model repository folder, or a Hub model
-    `USER/NAME[@revision]` (`runs.hub.resolve_run`)."""
-    path = _local(path)
-    newest = _find_checkpoint(path)
-    if newest is None:
-        raise UserError(
-            f"{path} is not an mvd checkpoint or run (no checkpoints/step-*/state.json); "
-            "pass a run folder written by `mvd pretrain` or `mvd finetune`, or a Hub model USER/NAME[@revision]"
-        )
-    return newest
-
-
-def _read_state(path: Path) -> dict:
-    """A checkpoint folder's state.json, checked to be an mvd checkpoint's."""
-    try:
-        state = json.loads((path / "state.json").read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise UserError(f"{path}/state.json is unreadable ({e}); it is not an mvd checkpoint") from None
-    if state.get("format") != FORMAT:
-        raise UserError(f"{path} is not an mvd checkpoint (format {state.get('format')!r}, expected {FORMAT!r})")
-    return state
+    `USER/NAME[@revision]` (`runs.hub.resolve_run`, the one resolver: a local folder wins when it exists)."""
+    return local_checkpoint(resolve_run(path))
 
 
 def load_checkpoint(path: Path | str) -> Checkpoint:
-    path = resolve_checkpoint(path)
-    state = _read_state(path)
-    try:
-        model = load_file(path / "model.safetensors")
-        # A model pushed without its optimiser state (`mvd push`) has none: state.json says so ("optimizers": {}).
-        has_training = (path / "training.safetensors").exists() or state.get("optimizers") != {}
-        training = load_file(path / "training.safetensors") if has_training else {}
-    except Exception as e:  # noqa: BLE001 - a corrupt file is bad input, one line
-        raise UserError(f"checkpoint {path} is corrupt ({type(e).__name__}: {e}); use an older one") from None
-    return Checkpoint(path=path, state=state, model=model, training=training)
+    return read_checkpoint(resolve_checkpoint(path))
 
 
 def check_same_model(
@@ -251,11 +191,6 @@ def restore_learner(learner, checkpoint: Checkpoint) -> None:
 
 def agent_from_checkpoint(checkpoint: Checkpoint, device: str = "cpu"):
     """Rebuild the agent a checkpoint describes and load its weights."""
-    import dataclasses
-
-    from mvd_pipeline.models import build_agent
-    from mvd_pipeline.models.config import agent_config_from_dict
-
     description = checkpoint.agent_description
     config = dataclasses.replace(agent_config_from_dict(description["config"]), device=str(device))
     agent = build_agent(
@@ -273,9 +208,6 @@ def agent_from_checkpoint(checkpoint: Checkpoint, device: str = "cpu"):
 
 def check_model_task(checkpoint: Checkpoint, task: str, fix: str = "use the task the model was trained for") -> None:
     """Before any simulator starts: the task has every camera of the model and its action size."""
-    from mvd_pipeline.envs import get_task_spec
-    from mvd_pipeline.views import check_views
-
     spec = get_task_spec(task)
     check_views(list(checkpoint.state["dataset"]["views"]), spec.views, f"task {task!r}", fix)
     if checkpoint.agent_description["action_dim"] != spec.action_dim:

@@ -106,7 +106,7 @@ def _to_uint8(images: torch.Tensor) -> np.ndarray:
 
 
 def _label(tile: np.ndarray, text: str) -> np.ndarray:
-    import cv2
+    import cv2  # lazy: ~0.1-0.2 s beyond torch (measured); only the Fig. 8 picture draws with it
 
     bar = np.full((12, tile.shape[1], 3), 255, np.uint8)
     cv2.putText(bar, text, (2, 9), cv2.FONT_HERSHEY_PLAIN, 0.7, (0, 0, 0), 1, cv2.LINE_AA)
@@ -118,7 +118,7 @@ def reconstruction_figure(
     agent, batch: dict, path: Path, views: list[str], frames: int = 6, context: int = 5, sequence: int = 0
 ) -> Path:
     """Write the Fig. 8-style PNG for one sequence of `batch`; returns its path."""
-    import cv2
+    import cv2  # lazy: as _label's
 
     agent.eval()
     images = batch["images"][sequence : sequence + 1]

@@ -12,10 +12,13 @@ a card (docs/design.md, "Model repositories"):
   curves.png             the run's learning curves, when `mvd plot RUN` drew them
 The network calls are huggingface_hub's own (`HfApi.create_repo`/`upload_folder`, `snapshot_download`,
 whose cache serves a model offline); everything up to them is ours and tested offline.
+This module reads checkpoint folders with `runs.checkpoint_folder` (never `runs.checkpoint`, which
+imports `resolve_run` from here).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import re
@@ -23,12 +26,18 @@ import shutil
 import tempfile
 from pathlib import Path
 
+import torch
+from huggingface_hub import constants
+from safetensors import safe_open
+
 from mvd_pipeline import __version__
 from mvd_pipeline.atomic import check_writable
-from mvd_pipeline.data.hub import PAPER, network_error, require_online
-from mvd_pipeline.data.location import is_repo_id, repo_id_of
+from mvd_pipeline.data.hub import PAPER, network_error, push_dataset, require_online
+from mvd_pipeline.data.location import is_repo_id, local_dataset_at, repo_id_of
 from mvd_pipeline.errors import UserError
-from mvd_pipeline.runs.checkpoint import FORMAT, Checkpoint, list_checkpoints, load_checkpoint
+from mvd_pipeline.models import agent_config_from_dict, build_agent
+from mvd_pipeline.models.methods import METHODS
+from mvd_pipeline.runs.checkpoint_folder import FORMAT, Checkpoint, list_checkpoints, load_local_checkpoint
 
 MODEL_FORMAT = "mvd-model/1"  # config.json's tag: what tells an mvd model repository from any other
 LICENSE = "apache-2.0"  # mvd-pipeline's own
@@ -90,8 +99,10 @@ def resolve_run(spec: str | Path) -> Path:
 
 
 def _download(spec: str, repo_id: str, revision: str | None, patterns: list[str]) -> Path:
+    # lazy: huggingface_hub's download API and httpx add ~0.5-1.5 s to this module's import (measured), paid by
+    # every command that loads a checkpoint; and tests patch `huggingface_hub.snapshot_download`
     import httpx
-    from huggingface_hub import constants, snapshot_download
+    from huggingface_hub import snapshot_download
     from huggingface_hub.errors import (
         GatedRepoError,
         HfHubHTTPError,
@@ -163,18 +174,9 @@ def read_model_config(folder: Path, spec: str) -> dict:
 def verify_model_folder(folder: Path, spec: str) -> None:
     """Before any simulator starts: the config, the checkpoint's description and the weights' shapes agree,
     and the method is one of ours. The task is checked by each command against the model's cameras."""
-    import dataclasses
-
-    import torch
-    from safetensors import safe_open
-
-    from mvd_pipeline.models import build_agent
-    from mvd_pipeline.models.config import agent_config_from_dict
-    from mvd_pipeline.models.methods import METHODS
-
     folder = Path(folder)
     config = read_model_config(folder, spec)
-    checkpoint = load_checkpoint(folder)  # state.json's format, the safetensors files
+    checkpoint = load_local_checkpoint(folder)  # state.json's format, the safetensors files
     agent, views = checkpoint.agent_description, list(checkpoint.state["dataset"]["views"])
     stated = {k: config.get(k) for k in ("method", "views", "image_size", "action_dim")}
     actual = {"method": agent["method"], "views": views}
@@ -352,8 +354,6 @@ def _probe_section(run: Path, step: int) -> list[str]:
 def model_card_text(run: Path, state: dict, repo_id: str, license: str, has_curves: bool, with_optimizer: bool) -> str:
     """The model card: YAML front matter, then what the model is, how it was trained, the run's own eval
     and probe tables ("not measured" where the run has none), its curves, the commands, how to use it."""
-    from mvd_pipeline.models.methods import METHODS
-
     agent, dataset = state["agent"], state.get("dataset") or {}
     method = agent["method"]
     row = METHODS.get(method)
@@ -364,7 +364,7 @@ def model_card_text(run: Path, state: dict, repo_id: str, license: str, has_curv
     task = state.get("task")
     tags = ["mvd-pipeline", "reinforcement-learning", "world-model", "multi-view", method]
     tags += [f"view:{v}" for v in views] + ([f"task:{task}"] if task else [])
-    from huggingface_hub import ModelCardData
+    from huggingface_hub import ModelCardData  # lazy: as _download's (the card's part of it, ~0.25 s)
 
     metadata = ModelCardData(
         library_name="mvd-pipeline",
@@ -475,13 +475,13 @@ def push_model(
     if not is_repo_id(repo_id):
         raise UserError(f"--repo-id {repo_id!r} is not of the form USER/NAME (letters, digits, '.', '_', '-')")
     run_dir, chosen = _choose_checkpoint(run, checkpoint)
-    ckpt = load_checkpoint(chosen)  # a damaged checkpoint: one line, nothing written
+    ckpt = load_local_checkpoint(chosen)  # a damaged checkpoint: one line, nothing written
     if with_optimizer and not (chosen / TRAINING).is_file():
         raise UserError(f"{chosen} has no optimiser state ({TRAINING}); drop --with-optimizer")
     if dry_run is not None:
         return _write_dry_run(run_dir, ckpt, Path(dry_run), repo_id, with_optimizer, license)
     require_online(f"push {repo_id}")
-    from huggingface_hub import HfApi, get_token
+    from huggingface_hub import HfApi, get_token  # lazy: as _download's; tests patch both
 
     token = get_token()
     if not token:
@@ -535,9 +535,6 @@ def push(
 ) -> str:
     """`mvd push`: a run folder becomes a model repository (`push_model`), a dataset a dataset repository
     (`data.hub.push_dataset`, unchanged); anything else is one line."""
-    from mvd_pipeline.data.hub import push_dataset
-    from mvd_pipeline.data.location import local_dataset_at
-
     root = Path(root)
     if is_run_folder(root):
         return push_model(root, repo_id, checkpoint, private, dry_run, with_optimizer, license or LICENSE)

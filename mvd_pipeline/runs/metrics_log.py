@@ -16,6 +16,7 @@ class MetricsLog:
         if enabled:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._file = open(self.path, "a")
+            # lazy: optional; with torch it costs ~4 s (measured) and the CLI imports this module (runs.plots)
             try:
                 from torch.utils.tensorboard import SummaryWriter
 

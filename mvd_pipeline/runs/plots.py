@@ -27,6 +27,7 @@ CURVES = (
 
 def plot_run(run_dirs: Path | list[Path], out: Path | None = None) -> Path:
     """One panel per curve; with several runs, one line per run in every panel (an A/B at a glance)."""
+    # lazy: the CLI imports this module at start-up; matplotlib.pyplot costs ~1.2 s (measured), `mvd --help` ~0.5 s
     import matplotlib
 
     matplotlib.use("Agg")

@@ -39,6 +39,10 @@ import torch
 import torch.nn.functional as F
 
 from mvd_pipeline.atomic import save_figure_atomic
+from mvd_pipeline.data.decode import column_array, corrupt_file_error
+from mvd_pipeline.data.features import STATE, state_groups_of
+from mvd_pipeline.data.metadata import read_info
+from mvd_pipeline.envs import ANGLE_STATE_GROUPS, get_task_spec
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.runs.ridge import (
     CV_FOLDS,
@@ -186,8 +190,6 @@ def episode_features(
 def probe_targets(ys: Sequence[np.ndarray], groups: Groups) -> tuple[list[np.ndarray], Groups]:
     """The states the probe scores: every angle group (`envs.ANGLE_STATE_GROUPS`) as the cos and the sin
     of each angle, since a raw angle that wraps puts one pose at two far-apart values."""
-    from mvd_pipeline.envs import ANGLE_STATE_GROUPS
-
     if not any(name in ANGLE_STATE_GROUPS for name, _ in groups):
         return list(ys), list(groups)
     bounds = np.cumsum([0] + [size for _, size in groups])
@@ -231,15 +233,11 @@ def cross_validated_r2(
 
 
 def dataset_state_groups(info: dict) -> Groups:
-    from mvd_pipeline.data.features import STATE, state_groups_of
-
     return state_groups_of(info["features"].get(STATE))
 
 
 def task_state_groups(task: str, state_dim: int) -> Groups:
     """The task's groups when they describe a `state_dim`-float state, else one group "state"."""
-    from mvd_pipeline.envs import get_task_spec
-
     spec = get_task_spec(task)
     if spec.state_groups and spec.state_dim == state_dim:
         return [(name, int(size)) for name, size in spec.state_groups]
@@ -248,11 +246,9 @@ def task_state_groups(task: str, state_dim: int) -> Groups:
 
 def read_states(path: Path, episodes: Sequence[int]) -> dict[int, np.ndarray]:
     """`observation.state` (L, S) float32 of the given episodes, in frame order (parquet, no images)."""
+    # lazy: pyarrow costs ~0.1-0.5 s beyond this module's imports (measured); only reading states needs it
     import pyarrow as pa
     import pyarrow.parquet as pq
-
-    from mvd_pipeline.data.decode import column_array, corrupt_file_error
-    from mvd_pipeline.data.features import STATE
 
     wanted = sorted({int(e) for e in episodes})
     parts: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
@@ -355,8 +351,6 @@ class PretrainProbe:
     spread), score on up to `episodes` held-out ones, every view subset. States are read once."""
 
     def __init__(self, cache, dataset_path: Path, train_eps: Sequence[int], held_out: Sequence[int], episodes: int = 8):
-        from mvd_pipeline.data.metadata import read_info
-
         self.cache = cache
         self.views = list(cache.views)
         self.groups = dataset_state_groups(read_info(dataset_path))
@@ -367,9 +361,6 @@ class PretrainProbe:
     @classmethod
     def create(cls, cache, dataset_path: Path, train_eps, held_out, episodes: int = 8) -> PretrainProbe | None:
         """None when there is nothing to probe: no state in the dataset, no held-out episode, or off."""
-        from mvd_pipeline.data.features import STATE
-        from mvd_pipeline.data.metadata import read_info
-
         if episodes <= 0 or not held_out or not train_eps:
             return None
         if STATE not in read_info(dataset_path)["features"]:
@@ -402,6 +393,7 @@ def format_table(rows: list[dict], groups: Groups) -> str:
 
 def write_plot(path: Path, rows: list[dict], groups: Groups, title: str) -> Path:
     """Grouped bars: one group of bars per state group (and the mean), one bar per view subset."""
+    # lazy: matplotlib.pyplot costs ~0.8-1.3 s (measured); only the picture needs it
     import matplotlib
 
     matplotlib.use("Agg")

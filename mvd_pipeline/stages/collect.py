@@ -12,6 +12,7 @@ import json
 import multiprocessing as mp
 import os
 import shutil
+import signal
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
@@ -190,8 +191,6 @@ def collect(cfg: CollectConfig, show_progress: bool = True) -> CollectResult:
 
 
 def _shard_main(cfg: CollectConfig, path: Path, repo_id: str, episodes: int, first_index: int, queue) -> None:
-    import signal
-
     # The parent decides about Ctrl-C; it stops us with SIGTERM (terminate), which, like a SIGTERM sent
     # to the whole group, drops the episode in progress and writes the finished ones to our shard.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -219,6 +218,7 @@ def _lerobot_quiet(quiet: bool):
     if not quiet:
         yield
         return
+    # lazy: lerobot.datasets.aggregate costs ~3.5 s beyond torch (measured); only a merge of shards needs it
     import av.logging
     import lerobot.datasets.aggregate as aggregate
 
@@ -234,7 +234,7 @@ def _lerobot_quiet(quiet: bool):
 
 def _merge_shards(target: Path, repo_id: str, shards: list[Path], quiet: bool = False) -> None:
     """target := target + shards (in order), swapped in atomically (the lock is held)."""
-    from lerobot.datasets.aggregate import aggregate_datasets
+    from lerobot.datasets.aggregate import aggregate_datasets  # lazy: as _lerobot_quiet's
 
     sources = ([target] if is_lerobot_dataset(target) else []) + [s for s in shards if is_lerobot_dataset(s)]
     if not sources or sources == [target]:

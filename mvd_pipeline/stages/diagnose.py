@@ -24,14 +24,20 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from mvd_pipeline.data.cache import EpisodeCache
+from mvd_pipeline.data.features import STATE, views_of
+from mvd_pipeline.data.hub import open_dataset, read_provenance
+from mvd_pipeline.data.metadata import read_info
 from mvd_pipeline.envs import get_task_spec, make_env
 from mvd_pipeline.envs.experts import reacher_finger
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.runs.checkpoint import agent_from_checkpoint, check_model_task, env_settings, load_checkpoint
+from mvd_pipeline.runs.probe import episode_features, read_states
 from mvd_pipeline.stages.agent_policy import AgentPolicy
 from mvd_pipeline.stages.evaluate import EVAL_SEED, evaluate_agent
 from mvd_pipeline.stages.policies import POLICIES, ExpertPolicy, check_policy, make_policy
 from mvd_pipeline.stages.rollout import play_episode
+from mvd_pipeline.views import check_views
 
 WHATS = ("reach", "plan", "parked", "imagination", "finger", "reward-targets")
 REACHER_ONLY = ("finger", "reward-targets")  # need the finger and the target (state groups arm_angles, to_target)
@@ -399,13 +405,6 @@ def reward_targets(agent, views: list[str], dataset, root: Path, groups) -> dict
     pays), by finger-target distance, by the policy that played each episode (the dataset's
     provenance) and per episode. A head right or wrong for whole episodes has learned which episode
     it is in, not where the finger is."""
-    from mvd_pipeline.data.cache import EpisodeCache
-    from mvd_pipeline.data.features import STATE, views_of
-    from mvd_pipeline.data.hub import open_dataset, read_provenance
-    from mvd_pipeline.data.metadata import read_info
-    from mvd_pipeline.runs.probe import episode_features, read_states
-    from mvd_pipeline.views import check_views
-
     path = open_dataset(dataset, root)
     columns = read_info(path)["features"]
     if STATE not in columns:

@@ -27,14 +27,17 @@ from pathlib import Path
 import torch
 
 from mvd_pipeline.config import Recipe
+from mvd_pipeline.data.cache import EpisodeCache, dataset_image_size
 from mvd_pipeline.data.decode import stored_image_size
 from mvd_pipeline.data.features import image_key
 from mvd_pipeline.data.location import repo_id_of
 from mvd_pipeline.data.metadata import check_metadata, is_lerobot_dataset, read_info
+from mvd_pipeline.data.sampler import SequenceSampler
 from mvd_pipeline.data.writer import BackgroundDatasetWriter
 from mvd_pipeline.envs import get_task_spec, make_env
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.image_size import IMAGE_SIZE
+from mvd_pipeline.models import Learner, build_agent
 from mvd_pipeline.progress import StepProgress, console
 from mvd_pipeline.runs.checkpoint import (
     check_model_task,
@@ -86,9 +89,6 @@ def _start(
     """(learner, views, counters, action repeat, commands) from a resumed finetune run, a pretrained run, or
     scratch. A fresh model is built at the dataset's image size (the paper's 64 for a new dataset); the action
     repeat is the source run's (None: the task's own); commands: those that made the source."""
-    from mvd_pipeline.data.cache import dataset_image_size
-    from mvd_pipeline.models import Learner, build_agent
-
     previous = resume_point(out, resume)
     if previous is not None:
         source = load_checkpoint(previous)
@@ -167,9 +167,6 @@ def _finetune(
     show_progress: bool,
     command: str | None = None,
 ) -> FinetuneResult:
-    from mvd_pipeline.data.cache import EpisodeCache
-    from mvd_pipeline.data.sampler import SequenceSampler
-
     ft, train = recipe.finetune, recipe.train
     get_task_spec(task)
     if ft.env_steps < 1 or ft.train_every < 1:

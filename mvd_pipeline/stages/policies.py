@@ -21,7 +21,9 @@ from typing import Protocol
 
 import numpy as np
 
+from mvd_pipeline.envs import get_task_spec
 from mvd_pipeline.envs.base import MultiViewEnv, StepResult
+from mvd_pipeline.envs.experts import EXPERTS
 from mvd_pipeline.errors import UserError
 
 
@@ -51,8 +53,6 @@ class ExpertPolicy:
     """The task's scripted expert, from the simulator's privileged state (never the images)."""
 
     def __init__(self, env: MultiViewEnv):
-        from mvd_pipeline.envs.experts import EXPERTS
-
         self.controller = EXPERTS[env.spec.domain](env)
 
     def reset(self, seed: int) -> None:
@@ -142,6 +142,8 @@ def check_policy(
         )
     if name in POLICIES:
         return None
+    # lazy: the CLI imports this module at start-up; runs.hub and runs.checkpoint load torch and lerobot
+    # (~3 s, measured), which only a trained policy needs
     from mvd_pipeline.runs.hub import parse_model_spec
 
     if not Path(name).exists() and parse_model_spec(name) is None:
@@ -150,7 +152,6 @@ def check_policy(
             f"{', '.join(sorted(POLICIES))}, a run or checkpoint folder of `mvd pretrain`/`finetune`, "
             "or a Hub model USER/NAME[@revision]"
         )
-    from mvd_pipeline.envs import get_task_spec
     from mvd_pipeline.runs.checkpoint import load_checkpoint
 
     # a folder that is no checkpoint, or a Hub model that cannot be had, is a one-line error there
@@ -180,6 +181,7 @@ def check_policy(
 def make_policy(name: str, env: MultiViewEnv, noise: float = 0.0, random_segments: float = 0.0) -> Policy:
     checkpoint = check_policy(name, env.spec.name, env.views, env.size, noise, random_segments)
     if checkpoint is not None:
+        # lazy: as check_policy's (torch, ~3 s)
         from mvd_pipeline.runs.checkpoint import agent_from_checkpoint
         from mvd_pipeline.stages.agent_policy import AgentPolicy
 
@@ -202,7 +204,7 @@ class SeededTorchPolicy:
         self.policy = policy
 
     def reset(self, seed: int) -> None:
-        import torch
+        import torch  # lazy: as check_policy's (a trained policy only)
 
         torch.manual_seed(seed)
         self.policy.reset(seed)

@@ -20,9 +20,15 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
+import torch.distributed
 
 from mvd_pipeline.config import Recipe
+from mvd_pipeline.data.cache import EpisodeCache, dataset_image_size, split_episodes
+from mvd_pipeline.data.hub import open_dataset
+from mvd_pipeline.data.sampler import SequenceSampler
 from mvd_pipeline.errors import UserError
+from mvd_pipeline.models import Learner, build_agent, get_method
+from mvd_pipeline.models.methods import min_views
 from mvd_pipeline.progress import StepProgress, console
 from mvd_pipeline.runs.checkpoint import (
     check_same_model,
@@ -72,13 +78,11 @@ class Distributed:
         """One flat all-reduce: every rank ends with the mean gradient (what DDP computes)."""
         if self.world == 1:
             return
-        import torch.distributed as dist
-
         grads = [p.grad for p in params if p.grad is not None]
         if not grads:
             return
         flat = torch.cat([g.reshape(-1) for g in grads])
-        dist.all_reduce(flat)
+        torch.distributed.all_reduce(flat)
         flat /= self.world
         offset = 0
         for g in grads:
@@ -90,38 +94,30 @@ class Distributed:
         local = float(sum(p.detach().double().abs().sum() for p in module.parameters()))
         if self.world == 1:
             return [local]
-        import torch.distributed as dist
-
         gathered: list[float] = [0.0] * self.world
-        dist.all_gather_object(gathered, local)
+        torch.distributed.all_gather_object(gathered, local)
         return gathered
 
     def any(self, flag: bool) -> bool:
         """True on every rank when it is True on any (a stop decided by one rank's clock)."""
-        import torch.distributed as dist
-
         value = torch.tensor([float(flag)], device=self.device)
-        dist.all_reduce(value, op=dist.ReduceOp.MAX)
+        torch.distributed.all_reduce(value, op=torch.distributed.ReduceOp.MAX)
         return bool(value.item())
 
     def broadcast_parameters(self, module: torch.nn.Module) -> None:
         if self.world == 1:
             return
-        import torch.distributed as dist
-
         for tensor in list(module.parameters()) + list(module.buffers()):
-            dist.broadcast(tensor.data, src=0)
+            torch.distributed.broadcast(tensor.data, src=0)
 
 
 def init_distributed(device: torch.device) -> Distributed:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world <= 1:
         return Distributed()
-    import torch.distributed as dist
-
-    if not dist.is_initialized():
-        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
-    return Distributed(rank=dist.get_rank(), world=dist.get_world_size(), device=str(device))
+    if not torch.distributed.is_initialized():
+        torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    return Distributed(rank=torch.distributed.get_rank(), world=torch.distributed.get_world_size(), device=str(device))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -154,12 +150,6 @@ def pretrain(
 def _pretrain(
     dataset: str | Path, recipe: Recipe, out: Path, resume: bool, root: Path, show_progress: bool, command: str | None
 ) -> PretrainResult:
-    from mvd_pipeline.data.cache import EpisodeCache, dataset_image_size, split_episodes
-    from mvd_pipeline.data.hub import open_dataset
-    from mvd_pipeline.data.sampler import SequenceSampler
-    from mvd_pipeline.models import Learner, build_agent, get_method
-    from mvd_pipeline.models.methods import min_views
-
     get_method(recipe.method)  # unknown method: one line before any work
     train = recipe.train
     if train.steps < 1 or train.batch_size < 1 or train.seq_len < 2:

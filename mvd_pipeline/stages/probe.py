@@ -9,8 +9,14 @@ from pathlib import Path
 
 import numpy as np
 
-from mvd_pipeline.atomic import check_writable
+from mvd_pipeline.atomic import check_writable, write_json_atomic
+from mvd_pipeline.data.cache import EpisodeCache, split_episodes
+from mvd_pipeline.data.features import STATE, views_of
+from mvd_pipeline.data.hub import open_dataset
+from mvd_pipeline.data.writer import read_info
 from mvd_pipeline.errors import UserError
+from mvd_pipeline.runs.checkpoint import agent_from_checkpoint, load_checkpoint
+from mvd_pipeline.runs.hub import results_dir
 from mvd_pipeline.runs.probe import (
     PIXEL_PROBE_SIZE,
     check_features,
@@ -42,8 +48,6 @@ def choose_split(state: dict, path: Path, num_episodes: int) -> tuple[list[int],
     """(fit episodes, score episodes, where the split comes from): the run's own split when it was
     pretrained on this dataset (episodes added since are scored too). Else no fit episodes: every
     episode is scored by cross-validation (`probe_subsets`), since none is held out from the run."""
-    from mvd_pipeline.data.cache import split_episodes
-
     train_cfg = (state.get("recipe") or {}).get("train") or {}
     fraction = float(train_cfg.get("holdout_fraction", 0.1))
     seed = int(train_cfg.get("seed", 0))
@@ -103,14 +107,6 @@ def probe_run(
 ) -> ProbeReport:
     """`mvd probe`: every check first (one-line UserError, nothing written), then the probe, then the
     JSON and PNG (each written to a temp name and renamed)."""
-    from mvd_pipeline.atomic import write_json_atomic
-    from mvd_pipeline.data.cache import EpisodeCache
-    from mvd_pipeline.data.features import STATE, views_of
-    from mvd_pipeline.data.hub import open_dataset
-    from mvd_pipeline.data.writer import read_info
-    from mvd_pipeline.runs.checkpoint import agent_from_checkpoint, load_checkpoint
-    from mvd_pipeline.runs.hub import results_dir
-
     check_features(features, "--features")  # before anything is loaded
     if episodes is not None and episodes < MIN_EPISODES:
         raise UserError(f"--episodes must be at least {MIN_EPISODES} (fit on some, score on others), not {episodes}")

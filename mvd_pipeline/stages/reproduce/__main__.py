@@ -44,6 +44,8 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    # lazy: the cells read the recipes, which load torch (~3 s, measured); `mvd reproduce --help` and the
+    # `mvd` CLI (which imports this module) do not
     from mvd_pipeline.stages.reproduce.aggregate import aggregate
     from mvd_pipeline.stages.reproduce.cells import load_cells
     from mvd_pipeline.stages.reproduce.orchestrator import Orchestrator, console

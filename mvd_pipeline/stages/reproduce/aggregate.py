@@ -14,6 +14,8 @@ from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 
+import numpy as np
+
 from mvd_pipeline.atomic import save_figure_atomic, write_json_atomic, write_text_atomic
 from mvd_pipeline.runs.metrics_log import read_metrics
 from mvd_pipeline.stages.reproduce.cells import (
@@ -278,8 +280,6 @@ def render_latex(rows: list[dict], methods: list[str], profile: str, seeds: int,
 def curve_over_seeds(curves: list[list[tuple[int, float]]]) -> tuple[list[int], list[float], list[float], list[int]]:
     """Mean and std over seeds on the union of their evaluation steps; a seed contributes (linearly
     interpolated) only inside the range of steps it reached."""
-    import numpy as np
-
     curves = [c for c in curves if c]
     if not curves:
         return [], [], [], []
@@ -298,6 +298,7 @@ def curve_over_seeds(curves: list[list[tuple[int, float]]]) -> tuple[list[int], 
 
 
 def plot_curves(results: list[CellResult], task: str, path: Path, profile: str) -> Path | None:
+    # lazy: matplotlib.pyplot costs ~0.8-1.3 s (measured); only the figures need it, not the tables
     import matplotlib
 
     matplotlib.use("Agg")
@@ -341,6 +342,7 @@ def reconstruction_source(results_dir: Path, cells: list[Cell], task: str) -> tu
 
 
 def plot_reconstruction(source: tuple[Cell, int, Path], path: Path, profile: str) -> Path:
+    # lazy: as plot_curves'
     import matplotlib
 
     matplotlib.use("Agg")

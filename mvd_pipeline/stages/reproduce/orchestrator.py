@@ -19,6 +19,7 @@ the tables are written from what finished, exit 130.
 from __future__ import annotations
 
 import fcntl
+import json
 import os
 import shutil
 import signal
@@ -420,8 +421,6 @@ def _tail(path: Path, lines: int) -> str:
 
 
 def _last_step(path: Path) -> int | None:
-    import json
-
     try:
         with open(path, "rb") as f:
             f.seek(0, os.SEEK_END)
