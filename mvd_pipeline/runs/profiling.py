@@ -102,7 +102,8 @@ def phases(learner: Learner):
         (torch.Tensor, "backward", BACKWARD),
     ]
     if wm.contrastive_head is not None:
-        patches.append((wm.contrastive_head, "loss", "NCE + overshooting"))
+        patches.append((wm.contrastive_head, "project", "NCE + overshooting"))
+        patches.append((wm.contrastive_head, "score", "NCE + overshooting"))
     patches += [(optimizer, "step", "optimiser steps") for optimizer in learner.optimizers.values()]
     saved = []
     for owner, attr, label in patches:

@@ -27,13 +27,13 @@ def test_a_slow_phase_shows_as_that_phase_and_backward_time_reaches_the_encoder(
     torch.manual_seed(0)
     learner = Learner(build_agent("mvdreamingv2", 2, 2, 16, load_recipe("smoke").agent))
     wm = learner.agent.world_model
-    slow = wm.contrastive_head.loss
+    slow = wm.contrastive_head.score
 
     def slowed(*args, **kwargs):
         time.sleep(0.05)
         return slow(*args, **kwargs)
 
-    wm.contrastive_head.loss = slowed
+    wm.contrastive_head.score = slowed
     result = profile_update(learner, batch(), updates=2)
     rows = {r.phase: r for r in result.rows}
     assert {"encoder", "posterior/prior scan", "fusion (PoE)", "imagination (prior + actor)"} <= set(rows)
