@@ -187,7 +187,7 @@ def test_file_states_its_protocol():
         assert [getattr(TASKS[alias], k) for k in shared] == [getattr(TASKS[measured], k) for k in shared]
 
 
-@pytest.mark.slow  # out of make test-fast: plays six pendulum episodes (about 30 s)
+@pytest.mark.slow  # out of make test-fast: plays six pendulum episodes (about 20 s)
 def test_file_is_what_the_code_computes():
     """baseline_returns (mvd eval --baselines; 64x64 images, the file's were 16x16) replays the file's
     first two random and expert episodes of pendulum_dual, random's one rewarded episode among the 30,
