@@ -16,7 +16,7 @@ DEMO_REPO ?= local/demo_reacher_blind
 help:
 	@echo "make demo    - set up, then collect -> pretrain -> finetune -> eval on a small two-camera default"
 	@echo "make test    - set up, then run the test suite"
-	@echo "make test-fast - the suite without the tests marked slow (the inner loop, about 2 min; it keeps the six-method learning test)"
+	@echo "make test-fast - the suite without the tests marked slow (the inner loop, under 2 min on 2 cores; it keeps the six-method learning test)"
 	@echo "make lint    - ruff lint and format check"
 	@echo "make collect TASK=pendulum_dual EPISODES=10 REPO=local/NAME - collect a dataset"
 	@echo "make bench   - benchmarks (print figures)"
@@ -34,8 +34,12 @@ $(STAMP): pyproject.toml scripts/find_python.sh scripts/install_system_deps.sh
 test: $(STAMP)
 	$(PY) -m pytest -q --durations=15
 
+# Two pytest workers with one torch thread each: two one-thread processes do nearly twice the work of
+# one two-thread process on 2 cores (the brief's 87-97 ms an update each against 78 ms alone). Work
+# stealing keeps the six ~15 s learning tests from ending on one worker (135 s -> 101 s; serial 177 s).
+# `make test`, which CI runs, stays serial.
 test-fast: $(STAMP)
-	$(PY) -m pytest -q -m "not slow" --durations=15
+	OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 $(PY) -m pytest -q -m "not slow" -n 2 --dist worksteal --durations=15
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

@@ -40,18 +40,12 @@ sys.path.insert(0, str(REPO / "bench"))
 
 from profile_update import cpu_name  # noqa: E402
 
-BASELINE_SNIPPET = """
-import json, sys
-from mvd_pipeline.envs import make_env
-from mvd_pipeline.stages.policies import make_policy
-from mvd_pipeline.stages.rollout import play_episode
-from mvd_pipeline.stages.evaluate import EVAL_SEED
-task, policy_name, episodes = sys.argv[1], sys.argv[2], int(sys.argv[3])
-env = make_env(task, seed=EVAL_SEED)
-policy = make_policy(policy_name, env)
-returns = [play_episode(env, policy, seed=EVAL_SEED + i).episode_return for i in range(episodes)]
-print(json.dumps(returns))
-"""
+# Random and expert returns through mvd eval's own protocol (stages/evaluate.baseline_returns), in a
+# process of their own: one simulator per process, and the learner keeps its torch threads.
+BASELINE_SNIPPET = (
+    "import json, sys; from mvd_pipeline.stages.evaluate import baseline_returns; "
+    "print(json.dumps(baseline_returns(sys.argv[1], sys.argv[2], int(sys.argv[3]))))"
+)
 GOALS = {  # the issue's goals, after pretrain + finetune
     "reacher_blind": "beats random by >= 300 and reaches >= half the expert's return",
     "pendulum_dual": "beats random by >= 100",
@@ -339,8 +333,10 @@ def main() -> None:
     parser.add_argument("--finetune-env-steps", type=int, default=7000)
     parser.add_argument("--expert-episodes", type=int, default=15)
     parser.add_argument("--random-episodes", type=int, default=15)
-    # Measured (6 episodes each): pendulum's expert returns 877 / 838 / 801 / 34 at noise 0 / 0.3 / 0.5 / 1.0,
-    # reacher's 988 / 986 / 984 / 966. At 1.0 the pendulum data holds almost no reward; 0.5 keeps it mixed.
+    # The noise trades reward in the data against coverage. On the evaluation seeds (docs/baselines.json,
+    # 30 episodes) pendulum's expert returns 813.1 noiseless and 725.7 at noise 0.3, reacher's 984.4 and
+    # 982.5; an earlier 6-episode sweep on other seeds (bench/results/learn-pendulum-2026-12-15) fell to
+    # 34 at noise 1.0, where the pendulum data holds almost no reward. 0.5 keeps it mixed.
     parser.add_argument("--noise", type=float, default=0.5, help="expert action noise of the dataset")
     parser.add_argument(
         "--random-segments", type=float, default=0.0, help="the expert episodes' share of held random segments"

@@ -12,8 +12,9 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+import torch
 
-from mvd_pipeline.atomic import replacing
+from mvd_pipeline.atomic import replacing, write_json_atomic
 from mvd_pipeline.envs import get_task_spec, make_env
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.runs.checkpoint import (
@@ -23,7 +24,11 @@ from mvd_pipeline.runs.checkpoint import (
     load_checkpoint,
     resolve_checkpoint,
 )
+from mvd_pipeline.runs.hub import results_dir
+from mvd_pipeline.runs.probe import cross_validated_r2, task_state_groups
+from mvd_pipeline.runs.ridge import MIN_EPISODES, cv_folds, mean_r2
 from mvd_pipeline.stages.agent_policy import AgentPolicy
+from mvd_pipeline.stages.policies import POLICIES, make_policy
 from mvd_pipeline.stages.rollout import play_episode
 from mvd_pipeline.views import check_views
 
@@ -62,7 +67,7 @@ def check_task_views(task: str, views: list[str]) -> None:
 
 def write_video(path: Path, frames: list[np.ndarray], fps: int) -> Path:
     """H.264 mp4 (yuv420p, playable everywhere) through PyAV; written to a temp name, then renamed."""
-    import av
+    import av  # lazy: PyAV only for a video; `mvd eval` without --video never needs it
 
     height, width = frames[0].shape[:2]
     with replacing(path) as tmp, av.open(str(tmp), mode="w") as container:
@@ -140,8 +145,6 @@ def _play_seeded(env, policy, agent, seed: int):
     """One episode whose posterior samples come from torch seeded with the episode seed, so an evaluation
     is a pure function of the model and the seeds (the same returns in any process, from a run folder
     or a Hub model); the caller's RNG (a finetune's) is left as it was."""
-    import torch
-
     cuda = [agent.device.index or 0] if agent.device.type == "cuda" else []
     with torch.random.fork_rng(devices=cuda):
         torch.manual_seed(seed)
@@ -194,9 +197,6 @@ def evaluate(
 def probe_state(task: str, data: list) -> tuple[dict[str, float | None] | None, str]:
     """R^2 per state group of a ridge probe from the policy's filtered (h, z) to the true state,
     cross-validated over the evaluation episodes (each predicted by a fit on the others)."""
-    from mvd_pipeline.runs.probe import cross_validated_r2, task_state_groups
-    from mvd_pipeline.runs.ridge import MIN_EPISODES, cv_folds, mean_r2
-
     if len(data) < MIN_EPISODES:
         return None, (
             f"skipped: the probe needs at least {MIN_EPISODES} evaluation episodes (fit on some, "
@@ -224,8 +224,6 @@ def baseline_returns(
 ) -> list[float]:
     """Returns of a reference policy (`random`, `expert`) on the same seeds and episode settings as an
     evaluated agent: the numbers every claim of learning stands beside."""
-    from mvd_pipeline.stages.policies import POLICIES, make_policy
-
     if policy not in POLICIES:
         raise UserError(f"unknown baseline {policy!r}; known: {', '.join(POLICIES)}")
     env = make_env(task, views=views, seed=seed, episode_steps=episode_steps, action_repeat=action_repeat)
@@ -288,10 +286,6 @@ def evaluate_study(
     """`mvd eval`: `evaluate` with the cameras in `present` (None: all), then with each camera left out
     (`drop_each_view`), and the `baselines` policies on the same seeds; the summary is written
     atomically to `json_out` (default RUN/eval/TASK-VIEWS.json; for a Hub model runs/hub/USER/NAME/eval/)."""
-    from mvd_pipeline.atomic import write_json_atomic
-    from mvd_pipeline.runs.hub import results_dir
-    from mvd_pipeline.stages.policies import POLICIES
-
     unknown = [b for b in baselines if b not in POLICIES]
     if unknown:
         raise UserError(f"unknown baseline {unknown[0]!r} in --baselines; known: {', '.join(POLICIES)}")
