@@ -25,6 +25,17 @@ CURVES = (
 )
 
 
+def run_labels(runs: list[Path]) -> list[str]:
+    """Each run's name, with as many parent folders as it takes to tell the runs apart (two runs' own
+    `pretrain/` folders are `a/pretrain` and `b/pretrain`)."""
+    parts = [Path(r).resolve().parts for r in runs]
+    for depth in range(1, max(len(p) for p in parts) + 1):
+        labels = ["/".join(p[-depth:]) for p in parts]
+        if len(set(labels)) == len(labels):
+            return labels
+    return labels
+
+
 def plot_run(run_dirs: Path | list[Path], out: Path | None = None) -> Path:
     """One panel per curve; with several runs, one line per run in every panel (an A/B at a glance)."""
     # lazy: the CLI imports this module at start-up; matplotlib.pyplot costs ~1.2 s (measured), `mvd --help` ~0.5 s
@@ -37,14 +48,14 @@ def plot_run(run_dirs: Path | list[Path], out: Path | None = None) -> Path:
     if len(runs) > 1 and out is None:
         raise UserError("several runs are drawn into one figure: pass --out PNG")
     curves: dict[str, list[tuple[str, list]]] = {}
-    for run in runs:
+    for run, label in zip(runs, run_labels(runs)):
         rows = read_metrics(run)
         if not rows:
             raise UserError(f"{run} has no metrics.jsonl rows; pass a run folder written by mvd pretrain/finetune")
         for split, key in CURVES:
             points = [(r["step"], r[key]) for r in rows if r.get("split") == split and isinstance(r.get(key), float)]
             if points:
-                curves.setdefault(f"{split}/{key}", []).append((run.name, points))
+                curves.setdefault(f"{split}/{key}", []).append((label, points))
     panels = [(title, curves[title]) for title in (f"{s}/{k}" for s, k in CURVES) if title in curves]
     cols = 3
     nrows = max(1, -(-len(panels) // cols))
@@ -61,6 +72,6 @@ def plot_run(run_dirs: Path | list[Path], out: Path | None = None) -> Path:
             ax.legend(fontsize=6)
     for ax in list(axes.flat)[len(panels) :]:
         ax.axis("off")
-    fig.suptitle(str(runs[0]) if len(runs) == 1 else ", ".join(r.name for r in runs), fontsize=9)
+    fig.suptitle(str(runs[0]) if len(runs) == 1 else ", ".join(run_labels(runs)), fontsize=9)
     fig.tight_layout()
     return save_figure_atomic(fig, Path(out) if out else runs[0] / "curves.png")

@@ -7,7 +7,7 @@ import pytest
 from conftest import run_mvd
 
 from mvd_pipeline.errors import UserError
-from mvd_pipeline.runs.plots import plot_run
+from mvd_pipeline.runs.plots import plot_run, run_labels
 
 
 def fake_run(folder, nce_start: float):
@@ -22,6 +22,12 @@ def test_several_runs_go_into_one_figure(tmp_path):
     out = plot_run([a, b], tmp_path / "ab.png")
     assert out == tmp_path / "ab.png" and matplotlib.image.imread(out).shape[0] > 100
     assert not (a / "curves.png").exists()  # the runs' own figures are left alone
+
+
+def test_runs_of_the_same_name_are_told_apart_by_their_parents(tmp_path):
+    runs = [tmp_path / "seed0" / "pretrain", tmp_path / "seed1" / "pretrain", tmp_path / "x" / "finetune"]
+    assert run_labels(runs) == ["seed0/pretrain", "seed1/pretrain", "x/finetune"]
+    assert run_labels([tmp_path / "glorot", tmp_path / "torch"]) == ["glorot", "torch"]
 
 
 def test_several_runs_need_an_out_path_and_each_its_metrics(tmp_path):
