@@ -47,8 +47,9 @@ def plot_run(run_dirs: Path | list[Path], out: Path | None = None) -> Path:
     runs = [Path(run_dirs)] if isinstance(run_dirs, str | Path) else [Path(r) for r in run_dirs]
     if len(runs) > 1 and out is None:
         raise UserError("several runs are drawn into one figure: pass --out PNG")
+    labels = run_labels(runs)
     curves: dict[str, list[tuple[str, list]]] = {}
-    for run, label in zip(runs, run_labels(runs)):
+    for run, label in zip(runs, labels):
         rows = read_metrics(run)
         if not rows:
             raise UserError(f"{run} has no metrics.jsonl rows; pass a run folder written by mvd pretrain/finetune")
@@ -72,6 +73,6 @@ def plot_run(run_dirs: Path | list[Path], out: Path | None = None) -> Path:
             ax.legend(fontsize=6)
     for ax in list(axes.flat)[len(panels) :]:
         ax.axis("off")
-    fig.suptitle(str(runs[0]) if len(runs) == 1 else ", ".join(run_labels(runs)), fontsize=9)
+    fig.suptitle(str(runs[0]) if len(runs) == 1 else ", ".join(labels), fontsize=9)
     fig.tight_layout()
     return save_figure_atomic(fig, Path(out) if out else runs[0] / "curves.png")
