@@ -36,7 +36,8 @@ test: $(STAMP)
 
 # Two pytest workers with one torch thread each: two one-thread processes do nearly twice the work of
 # one two-thread process on 2 cores (the brief's 87-97 ms an update each against 78 ms alone). Work
-# stealing keeps the six ~15 s learning tests from ending on one worker (135 s -> 101-132 s over three runs; serial 177 s).
+# stealing keeps the six 10-15 s learning tests from ending on one worker: 135 s -> 101-132 s over three
+# runs, then 84-92 s over three with the learning tests at 200 updates instead of 300 (serial: 177 s at 300).
 # `make test`, which CI runs, stays serial.
 test-fast: $(STAMP)
 	OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 $(PY) -m pytest -q -m "not slow" -n 2 --dist worksteal --durations=15

@@ -1,5 +1,5 @@
 """Every method learns from images: on synthetic two-view sequences (tests/models/helpers_synthetic.py) a
-tiny model of each of the six methods, trained a few hundred updates, predicts an image-dependent
+tiny model of each of the six methods, trained 200 updates, predicts an image-dependent
 reward on unseen sequences far better than its mean, and the contrastive methods retrieve the right
 time step far above chance. A model shown black images must fail the same check, so the check can
 fail; a sampler that ignores its probabilities (every categorical sample class 0) fails it too.
@@ -15,7 +15,7 @@ from mvd_pipeline.models import METHODS, AgentConfig, BehaviorConfig, Learner, W
 from mvd_pipeline.models.objectives import standardize_features
 
 B, T = 16, 16
-UPDATES = 300
+UPDATES = 200  # at 300 the margins were the same (mvdreamingv2: reward ratio 0.095 against 0.103, 7x chance against 9x)
 HELD_OUT = 8  # sequences; retrieval among 128 steps (many more would hold indistinguishable frames)
 
 
@@ -80,7 +80,8 @@ def test_every_method_learns_an_image_dependent_reward(method):
     score = train_and_score(method)
     assert score["reward_ratio"] < 0.15, score
     if "retrieval" in score:
-        # measured 5-47x chance (mvdreamingv2 is the weakest, 5-10x, and varies with the thread count)
+        # measured 9-41x chance, reward ratio at most 0.103 (mvdreamingv2 and mvdreaming the weakest, 9-11x,
+        # with one torch thread or two)
         assert score["retrieval"] > 3 * score["chance"], score
 
 
