@@ -1,6 +1,6 @@
 """Bare environment speed: agent steps per second (step + render of the default views), random policy.
 
-    .venv/bin/python bench/bench_envs.py [--steps N] [--size S] [--tasks a,b]
+    .venv/bin/python bench/bench_envs.py [--steps N] [--size S] [--tasks a,b] [--samples K]
 
 Each task is measured in its own fresh process (dm_control and robosuite never share one), after a
 warm-up reset and a few steps; the timed loop includes the resets at episode ends, as collection does.
@@ -26,12 +26,15 @@ if str(ROOT) not in sys.path:
 _MARK = "BENCH_ENVS "
 
 
-def _measure_here(task: str, steps: int, seed: int = 0, size: int = 64) -> dict:
-    """Time `steps` random-policy agent steps of `task` in this process."""
+def _measure_here(task: str, steps: int, seed: int = 0, size: int = 64, samples: int | None = None) -> dict:
+    """Time `steps` random-policy agent steps of `task` in this process (`samples`: multisampling, if given)."""
     import numpy as np
 
     import mvd_pipeline  # noqa: F401  (MUJOCO_GL before mujoco)
-    from mvd_pipeline.envs import make_env
+    from mvd_pipeline.envs import make_env, rendering
+
+    if samples is not None:
+        rendering.OFFSCREEN_SAMPLES = samples
 
     t0 = time.perf_counter()
     env = make_env(task, size=size, seed=seed)
@@ -58,6 +61,7 @@ def _measure_here(task: str, steps: int, seed: int = 0, size: int = 64) -> dict:
         "ms_per_step": 1e3 * elapsed / steps,
         "build_s": build_s,
         "resets": resets,
+        "samples": rendering.OFFSCREEN_SAMPLES,
         "state_dim": env.state_dim,
         "fps": env.spec.fps(env.action_repeat),
     }
@@ -65,10 +69,12 @@ def _measure_here(task: str, steps: int, seed: int = 0, size: int = 64) -> dict:
     return out
 
 
-def measure(task: str, steps: int, seed: int = 0, size: int = 64) -> dict:
+def measure(task: str, steps: int, seed: int = 0, size: int = 64, samples: int | None = None) -> dict:
     """`_measure_here` in a fresh subprocess; returns its dict."""
     cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", task, "--steps", str(steps),
            "--seed", str(seed), "--size", str(size)]  # fmt: skip
+    if samples is not None:
+        cmd += ["--samples", str(samples)]
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=3600)
     lines = [line for line in proc.stdout.splitlines() if line.startswith(_MARK)]
@@ -93,21 +99,27 @@ def main(argv=None) -> None:
     parser.add_argument("--size", type=int, default=64)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--tasks", default=",".join(TASKS), help="comma-separated task names")
+    parser.add_argument(
+        "--samples", type=int, default=None, help="offscreen multisampling [default: the package's, 0: off]"
+    )
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     parser.add_argument("--json", action="store_true", help="print one JSON line per task instead")
     args = parser.parse_args(argv)
     if args.worker:
-        print(_MARK + json.dumps(_measure_here(args.worker, args.steps, args.seed, args.size)), flush=True)
+        print(
+            _MARK + json.dumps(_measure_here(args.worker, args.steps, args.seed, args.size, args.samples)), flush=True
+        )
         return
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
     print(f"bare env speed: random policy, {args.steps} agent steps, {args.size}x{args.size}, "
+          f"multisampling {'the package default' if args.samples is None else args.samples}, "
           f"one process per task, {os.cpu_count()} CPUs, MUJOCO_GL={os.environ.get('MUJOCO_GL', 'egl')}")  # fmt: skip
     header = f"{'task':<16} {'views':<24} {'state':>5} {'fps':>5} {'steps/s':>8} {'ms/step':>8} {'build s':>8}"
     if not args.json:
         print(header)
         print("-" * len(header))
     for task in tasks:
-        r = measure(task, args.steps, args.seed, args.size)
+        r = measure(task, args.steps, args.seed, args.size, args.samples)
         if args.json:
             print(json.dumps(r))
             continue

@@ -5,7 +5,7 @@ per environment, sized exactly to the requested image, drawing each named camera
 step. Neither dm_control's nor robosuite's own renderer is used (they are ~10x slower at 64x64 and
 they fight over the EGL context when both live in one process).
 
-Speed settings (measured on CPU/llvmpipe, 64x64): multisampling off (`offsamples=0`), a small
+Speed settings (measured on CPU/llvmpipe, 64x64): multisampling off (`OFFSCREEN_SAMPLES`), a small
 shadow map and an offscreen buffer of exactly `size` x `size`; together ~8x faster than dm_control's
 `physics.render` at its defaults. They must be set on the model *before* the GL context is made.
 """
@@ -23,6 +23,9 @@ import numpy as np
 # Small but non-zero: shadows help depth perception (the pendulum's bob above the floor, the cube on
 # the table) and a 256 map costs ~1 ms per frame at 64x64; 0 would turn shadows off.
 SHADOW_SIZE = 256
+# Multisampling off. MuJoCo's default of 4 draws the 2-pixel reacher arm anti-aliased but halves
+# reacher_blind's env steps/s (`bench/bench_envs.py --samples 4`; docs/speed.md).
+OFFSCREEN_SAMPLES = 0
 
 _LIVE: weakref.WeakSet = weakref.WeakSet()  # renderers not yet closed
 _ATEXIT_REGISTERED = False
@@ -65,7 +68,7 @@ def configure_offscreen(model, size: int, shadow_size: int = SHADOW_SIZE) -> Non
     """Set the model's visual options for fast small renders (before any GL context exists)."""
     model.vis.global_.offwidth = size
     model.vis.global_.offheight = size
-    model.vis.quality.offsamples = 0
+    model.vis.quality.offsamples = OFFSCREEN_SAMPLES
     model.vis.quality.shadowsize = shadow_size
 
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mvd_pipeline.envs import TASKS, make_env
+from mvd_pipeline.envs import TASKS, make_env, rendering
 
 pytestmark = pytest.mark.slow  # out of make test-fast: every task's simulator is built and stepped
 
@@ -95,6 +95,22 @@ def test_reacher_arm_moves_in_the_picture(env_factory):
     for _ in range(15):
         after = env.step(np.ones(2)).images["full"]
     assert np.abs(before.astype(int) - after.astype(int)).sum() > 0
+
+
+def test_multisampling_is_the_rendering_setting_and_smooths_the_edges(env_factory, monkeypatch):
+    # bench_envs.py --samples measures collection with it; the package renders without (rendering.py)
+    def frame(samples):
+        monkeypatch.setattr(rendering, "OFFSCREEN_SAMPLES", samples)
+        env = env_factory("reacher_single")
+        env.reset(seed=0)
+        for _ in range(3):
+            image = env.step(np.ones(2)).images["full"]
+        return image.astype(int)
+
+    plain, again, smoothed = frame(0), frame(0), frame(4)
+    assert np.array_equal(plain, again)
+    edges = np.abs(plain - smoothed).max(-1) > 0
+    assert 100 < edges.sum() < 0.2 * edges.size, edges.sum()  # measured 393 of 4096: the edges, not the floor
 
 
 def test_pendulum_views_differ_and_both_follow_the_pole(env_factory):
