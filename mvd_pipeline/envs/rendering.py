@@ -23,8 +23,8 @@ import numpy as np
 # Small but non-zero: shadows help depth perception (the pendulum's bob above the floor, the cube on
 # the table) and a 256 map costs ~1 ms per frame at 64x64; 0 would turn shadows off.
 SHADOW_SIZE = 256
-# Multisampling off. MuJoCo's default of 4 draws the 2-pixel reacher arm anti-aliased but halves
-# reacher_blind's env steps/s (`bench/bench_envs.py --samples 4`; docs/speed.md).
+# Multisampling off. MuJoCo's default of 4 draws the 2-pixel reacher arm anti-aliased but cuts
+# reacher_blind's env steps/s 2.2-3x (`bench/bench_envs.py --samples 4`; docs/speed.md).
 OFFSCREEN_SAMPLES = 0
 
 _LIVE: weakref.WeakSet = weakref.WeakSet()  # renderers not yet closed
