@@ -98,7 +98,7 @@ def test_reacher_arm_moves_in_the_picture(env_factory):
 
 
 def test_multisampling_is_the_rendering_setting_and_smooths_the_edges(env_factory, monkeypatch):
-    # bench_envs.py --samples measures collection with it; the package renders without (rendering.py)
+    # bench_envs.py --samples measures its cost; the package renders without it (rendering.py)
     def frame(samples):
         monkeypatch.setattr(rendering, "OFFSCREEN_SAMPLES", samples)
         env = env_factory("reacher_single")
