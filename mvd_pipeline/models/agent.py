@@ -60,6 +60,7 @@ class Agent(nn.Module):
         self.behavior = ActorCritic(self.world_model.feat_dim, action_dim, config.behavior)
         initialise(self, config.init)
         self.behavior.target_critic.load_state_dict(self.behavior.critic.state_dict())  # it starts as the critic
+        self.world_model.reset_target_encoder()  # and the NCE's target encoder as the encoder
 
     def describe(self) -> dict:
         """Plain-typed description: `build_agent(**{k: d[k] for k in ...})` rebuilds the same shapes."""
@@ -184,7 +185,8 @@ class Learner:
         probe = world_model.contrastive
         self.decoder_params = list(world_model.decoder.parameters()) if probe else []
         decoder_ids = {id(p) for p in self.decoder_params}
-        self.model_params = [p for p in world_model.parameters() if id(p) not in decoder_ids]
+        # (a target encoder's copies have no gradient: they follow the encoder, update_target_encoder)
+        self.model_params = [p for p in world_model.parameters() if id(p) not in decoder_ids and p.requires_grad]
         self.actor_params = list(agent.behavior.actor.parameters())
         self.critic_params = list(agent.behavior.critic.parameters())
         self.optimizers = {
@@ -219,6 +221,7 @@ class Learner:
         self._sync(self.model_params + self.decoder_params)
         metrics["model_grad_norm"] = torch.nn.utils.clip_grad_norm_(self.model_params, wm_cfg.grad_clip)
         opt.step()
+        agent.world_model.update_target_encoder()
         if "decoder" in self.optimizers and any(p.grad is not None for p in self.decoder_params):
             metrics["decoder_grad_norm"] = torch.nn.utils.clip_grad_norm_(self.decoder_params, wm_cfg.grad_clip)
             self.optimizers["decoder"].step()

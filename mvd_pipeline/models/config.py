@@ -94,6 +94,14 @@ class WorldModelConfig:
     # while the 2-pixel arm is left unread (issue 25); within a sequence only what moves can.
     nce_sequence_scale: float = 0.0
     nce_state: str = "sample"  # the scored state: "sample" (h, z) or "mean" (h, E[z]); see world_model.loss
+    # The encoder of the NCE's image side (the crops): "online", the encoder being trained (the paper;
+    # most of its NCE gradient then comes through the crops, and at the start that gradient is noise,
+    # issue 25), or "ema", a copy with no gradient that follows it by an exponential moving average
+    # (CURL's key encoder), so the encoder learns only from what the state must predict.
+    nce_target: str = "online"
+    # "ema" only: the copy keeps this fraction of itself at each update (CURL's DMC value, encoder_tau
+    # 0.05); 0 is a plain stop-gradient (the target is the current encoder, detached).
+    nce_target_momentum: float = 0.95
     # PoE only: drop each view from the fusion with this probability per training sequence (at least
     # one is kept), while the NCE targets and the decoder still see every present view. Off in the
     # paper (it is silent); on, it trains single-camera filtering for the missing-camera study.

@@ -13,6 +13,8 @@ embedding); it is what Fig. 8 of the paper shows. Decoder-free methods train it 
 
 from __future__ import annotations
 
+import copy
+
 import torch
 from torch import nn
 
@@ -28,6 +30,7 @@ OBJECTIVES = ("reconstruction", "contrastive", "multiview_contrastive")
 FUSIONS = ("stack", "poe")
 NCE_ANCHORS = ("fused", "per_view", "both")
 CROP_SHIFTS = ("image", "sequence")
+NCE_TARGETS = ("online", "ema")
 
 
 class WorldModel(nn.Module):
@@ -41,6 +44,7 @@ class WorldModel(nn.Module):
             ("nce_anchor", c.nce_anchor, NCE_ANCHORS),
             ("crop_shift", c.crop_shift, CROP_SHIFTS),
             ("categorical_fusion", c.categorical_fusion, CATEGORICAL_RULES),
+            ("nce_target", c.nce_target, NCE_TARGETS),
         ):
             if value not in known:
                 raise UserError(f"unknown world_model.{key} {value!r}; known: {', '.join(known)}")
@@ -80,7 +84,29 @@ class WorldModel(nn.Module):
             if self.contrastive
             else None
         )
+        if not 0.0 <= c.nce_target_momentum < 1.0:
+            raise UserError(
+                f"world_model.nce_target_momentum is {c.nce_target_momentum}; use a value in [0, 1) (0.95: CURL's)"
+            )
+        # The crops' encoder when nce_target = "ema": no gradient, moved by `update_target_encoder`.
+        self.target_encoder = (
+            copy.deepcopy(self.encoder).requires_grad_(False) if self.contrastive and c.nce_target == "ema" else None
+        )
         self.free_nats = resolved_free_nats(c)
+
+    def reset_target_encoder(self) -> None:
+        """The target encoder becomes the encoder (at construction, after the initialisation)."""
+        if self.target_encoder is not None:
+            self.target_encoder.load_state_dict(self.encoder.state_dict())
+
+    @torch.no_grad()
+    def update_target_encoder(self) -> None:
+        """One moving-average step toward the encoder, after each optimiser step."""
+        if self.target_encoder is None:
+            return
+        keep = self.config.nce_target_momentum
+        for target, source in zip(self.target_encoder.parameters(), self.encoder.parameters()):
+            target.lerp_(source.detach(), 1.0 - keep)
 
     def enable_compile(self) -> None:
         self.encoder.compile(dynamic=False)
@@ -146,6 +172,12 @@ class WorldModel(nn.Module):
             h, z = h[:, :-1], z[:, :-1]
         return total
 
+    def crops(self, x: torch.Tensor, b: int, t: int) -> torch.Tensor:
+        """The NCE's image side: random-shift crops of the encoder input x (B*T*experts, C, H, W)."""
+        c = self.config
+        shift = sequence_shift(b, t, self.experts, c.crop_pad, x.device) if c.crop_shift == "sequence" else None
+        return random_shift(x, c.crop_pad, shift)
+
     # ----- training loss -----
 
     def loss(self, batch: dict, probe_decoder: bool | None = None):
@@ -167,10 +199,12 @@ class WorldModel(nn.Module):
                 check_view_mask(view_mask)
         x = self.encoder_input(images, view_mask)
         n = x.shape[0]  # b * t (stacked) or b * t * v (PoE)
-        if self.contrastive and c.crop_pad > 0:
-            shift = sequence_shift(b, t, self.experts, c.crop_pad, device) if c.crop_shift == "sequence" else None
-            crops = random_shift(x, c.crop_pad, shift)
-            embed_all = self.encoder(torch.cat([x, crops]))  # one batched pass for both
+        if self.target_encoder is not None:
+            embed = self.encoder(x)
+            with torch.no_grad():
+                crop_embed = self.target_encoder(self.crops(x, b, t) if c.crop_pad > 0 else x)
+        elif self.contrastive and c.crop_pad > 0:
+            embed_all = self.encoder(torch.cat([x, self.crops(x, b, t)]))  # one batched pass for both
             embed, crop_embed = embed_all[:n], embed_all[n:]
         else:
             embed = self.encoder(x)

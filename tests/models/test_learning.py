@@ -105,3 +105,12 @@ def test_product_fusion_learns_an_image_dependent_reward():
     score = train_and_score("mvdreamingv2", categorical_fusion="product")
     assert score["reward_ratio"] < 0.15, score
     assert score["retrieval"] > 3 * score["chance"], score
+
+
+@pytest.mark.slow
+def test_an_ema_target_encoder_learns_an_image_dependent_reward():
+    # world_model.nce_target = ema: the crops' encoder is a moving average with no gradient (CURL);
+    # measured reward ratio 0.12, retrieval 7x chance
+    score = train_and_score("mvdreamingv2", nce_target="ema")
+    assert score["reward_ratio"] < 0.15, score
+    assert score["retrieval"] > 3 * score["chance"], score
