@@ -44,7 +44,7 @@ def test_the_target_encoder_starts_as_the_encoder_gets_no_gradient_and_follows_i
 
 def test_the_crops_are_encoded_by_the_target_encoder():
     # A target encoder that outputs zeros makes every candidate score 0: the NCE is exactly
-    # log(1 + negatives), whatever the encoder itself does.
+    # log(1 + negatives), whatever the encoder itself does; an untouched copy does not.
     learner = ema_learner(crop_pad=1)
     wm = learner.agent.world_model
     with torch.no_grad():
@@ -53,10 +53,10 @@ def test_the_crops_are_encoded_by_the_target_encoder():
     b, t, v = 2, 4, 2
     with torch.no_grad():
         _, metrics, _, _ = wm.loss(random_batch(b=b, t=t, v=v))
-        _, online_metrics, _, _ = ema_learner(crop_pad=1).agent.world_model.loss(random_batch(b=b, t=t, v=v))
+        _, untouched_metrics, _, _ = ema_learner(crop_pad=1).agent.world_model.loss(random_batch(b=b, t=t, v=v))
     negatives = (b * t - 1) * v
     assert float(metrics["nce"]) == pytest.approx(math.log(1 + negatives), abs=1e-5)
-    assert float(online_metrics["nce"]) != pytest.approx(math.log(1 + negatives), abs=1e-3)
+    assert float(untouched_metrics["nce"]) != pytest.approx(math.log(1 + negatives), abs=1e-3)
 
 
 def test_the_target_encoder_is_saved_and_loaded_with_the_checkpoint(tmp_path):
