@@ -5,20 +5,24 @@ per environment, sized exactly to the requested image, drawing each named camera
 step. Neither dm_control's nor robosuite's own renderer is used (they are ~10x slower at 64x64 and
 they fight over the EGL context when both live in one process).
 
-Speed settings (measured on CPU/llvmpipe, 64x64): multisampling off (`OFFSCREEN_SAMPLES`), a small
-shadow map and an offscreen buffer of exactly `size` x `size`; together ~8x faster than dm_control's
-`physics.render` at its defaults. They must be set on the model *before* the GL context is made.
+Speed settings (measured on CPU/llvmpipe, 64x64): multisampling off (`OFFSCREEN_SAMPLES`, or
+`$MVD_RENDER_SAMPLES`), a small shadow map and an offscreen buffer of exactly `size` x `size`;
+together ~8x faster than dm_control's `physics.render` at its defaults. They must be set on the model
+*before* the GL context is made.
 """
 
 from __future__ import annotations
 
 import atexit
 import ctypes
+import os
 import weakref
 from collections.abc import Sequence
 
 import mujoco  # mvd_pipeline/__init__.py has set MUJOCO_GL; only the simulator modules import this one
 import numpy as np
+
+from mvd_pipeline.errors import UserError
 
 # Small but non-zero: shadows help depth perception (the pendulum's bob above the floor, the cube on
 # the table) and a 256 map costs ~1 ms per frame at 64x64; 0 would turn shadows off.
@@ -26,6 +30,9 @@ SHADOW_SIZE = 256
 # Multisampling off. MuJoCo's default of 4 draws the 2-pixel reacher arm anti-aliased but cuts
 # reacher_blind's env steps/s 2.2-3x (`bench/bench_envs.py --samples 4`; docs/speed.md).
 OFFSCREEN_SAMPLES = 0
+# The environment variable that overrides it for every renderer of a run, the actor's and the
+# evaluator's processes included (they inherit it): e.g. MVD_RENDER_SAMPLES=4 for MuJoCo's default.
+RENDER_SAMPLES_VARIABLE = "MVD_RENDER_SAMPLES"
 
 _LIVE: weakref.WeakSet = weakref.WeakSet()  # renderers not yet closed
 _ATEXIT_REGISTERED = False
@@ -64,11 +71,23 @@ def _mat2quat(rot: np.ndarray) -> np.ndarray:
     return quat
 
 
+def offscreen_samples() -> int:
+    """The multisampling new renderers get: $MVD_RENDER_SAMPLES if set, else `OFFSCREEN_SAMPLES`."""
+    raw = os.environ.get(RENDER_SAMPLES_VARIABLE)
+    if raw is None:
+        return OFFSCREEN_SAMPLES
+    if not raw.strip().isdigit():
+        raise UserError(
+            f"{RENDER_SAMPLES_VARIABLE}={raw!r} is not a number of samples: set it to 0 (off) or e.g. 4, or unset it"
+        )
+    return int(raw)
+
+
 def configure_offscreen(model, size: int, shadow_size: int = SHADOW_SIZE) -> None:
     """Set the model's visual options for fast small renders (before any GL context exists)."""
     model.vis.global_.offwidth = size
     model.vis.global_.offheight = size
-    model.vis.quality.offsamples = OFFSCREEN_SAMPLES
+    model.vis.quality.offsamples = offscreen_samples()
     model.vis.quality.shadowsize = shadow_size
 
 

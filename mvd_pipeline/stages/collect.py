@@ -160,6 +160,8 @@ def collect(cfg: CollectConfig, show_progress: bool = True) -> CollectResult:
         else:
             total, interrupted = _collect_parallel(cfg, path, report, on_ready, quiet=not show_progress)
     if returns:  # meta/mvd_provenance.json: how each part of the dataset was made (the dataset card shows it)
+        from mvd_pipeline.envs.rendering import offscreen_samples  # loads MuJoCo, which the episodes have
+
         append_provenance(
             path,
             {
@@ -169,6 +171,7 @@ def collect(cfg: CollectConfig, show_progress: bool = True) -> CollectResult:
                 "noise": cfg.noise,
                 "random_segments": cfg.random_segments,
                 "seed": cfg.seed,
+                "render_samples": offscreen_samples(),  # $MVD_RENDER_SAMPLES is not on the command line
                 "episodes_added": len(returns),
                 "version": __version__,
                 "date": datetime.now(UTC).isoformat(timespec="seconds"),

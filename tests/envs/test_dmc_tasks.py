@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from mvd_pipeline.envs import TASKS, make_env, rendering
+from mvd_pipeline.errors import UserError
 
 pytestmark = pytest.mark.slow  # out of make test-fast: every task's simulator is built and stepped
 
@@ -111,6 +112,25 @@ def test_multisampling_is_the_rendering_setting_and_smooths_the_edges(env_factor
     assert np.array_equal(plain, again)
     edges = np.abs(plain - smoothed).max(-1) > 0
     assert 100 < edges.sum() < 0.2 * edges.size, edges.sum()  # measured 393 of 4096: the edges, not the floor
+
+
+def test_the_render_samples_variable_sets_multisampling_and_refuses_a_bad_value(env_factory, monkeypatch):
+    # MVD_RENDER_SAMPLES reaches every renderer of a run, those in the actor's process included
+    def frame():
+        env = env_factory("reacher_single")
+        env.reset(seed=0)
+        return env.step(np.ones(2)).images["full"]
+
+    plain = frame()
+    monkeypatch.setattr(rendering, "OFFSCREEN_SAMPLES", 4)
+    smoothed = frame()
+    assert not np.array_equal(plain, smoothed)
+    monkeypatch.setattr(rendering, "OFFSCREEN_SAMPLES", 0)
+    monkeypatch.setenv(rendering.RENDER_SAMPLES_VARIABLE, "4")
+    assert np.array_equal(frame(), smoothed)
+    monkeypatch.setenv(rendering.RENDER_SAMPLES_VARIABLE, "four")
+    with pytest.raises(UserError, match="MVD_RENDER_SAMPLES='four' is not a number of samples"):
+        frame()
 
 
 def test_pendulum_views_differ_and_both_follow_the_pole(env_factory):

@@ -153,7 +153,7 @@ def test_collect_with_the_noisy_expert_records_policy_and_noise(tmp_path, mvd):
     )
     assert result.returncode == 0, result.stderr
     run = read_provenance(tmp_path / "t" / "expert")[-1]
-    assert run["policy"] == "expert" and run["noise"] == 0.2
+    assert run["policy"] == "expert" and run["noise"] == 0.2 and run["render_samples"] == 0
     assert _actions(tmp_path / "t" / "expert").shape == (6, 1)
 
 
