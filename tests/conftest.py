@@ -6,9 +6,11 @@ from pathlib import Path
 
 import pytest
 
-# Tests never reach the Hub, and render headless.
+# Tests never reach the Hub, and render headless, with the package's own rendering settings (a user's
+# MVD_RENDER_SAMPLES would change every frame the tests compare).
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.pop("MVD_RENDER_SAMPLES", None)
 
 # A suite started in the background (`make test &`, nohup) inherits SIGINT ignored, and so would every
 # command it starts: the Ctrl-C tests would then test nothing. A handled signal is reset to the

@@ -76,7 +76,7 @@ def offscreen_samples() -> int:
     raw = os.environ.get(RENDER_SAMPLES_VARIABLE)
     if raw is None:
         return OFFSCREEN_SAMPLES
-    if not raw.strip().isdigit():
+    if not raw.strip().isdecimal():
         raise UserError(
             f"{RENDER_SAMPLES_VARIABLE}={raw!r} is not a number of samples: set it to 0 (off) or e.g. 4, or unset it"
         )

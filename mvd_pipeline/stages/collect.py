@@ -160,7 +160,7 @@ def collect(cfg: CollectConfig, show_progress: bool = True) -> CollectResult:
         else:
             total, interrupted = _collect_parallel(cfg, path, report, on_ready, quiet=not show_progress)
     if returns:  # meta/mvd_provenance.json: how each part of the dataset was made (the dataset card shows it)
-        from mvd_pipeline.envs.rendering import offscreen_samples  # loads MuJoCo, which the episodes have
+        from mvd_pipeline.envs.rendering import offscreen_samples  # here: MuJoCo, loaded by the episodes by now
 
         append_provenance(
             path,

@@ -115,7 +115,7 @@ def test_multisampling_is_the_rendering_setting_and_smooths_the_edges(env_factor
 
 
 def test_the_render_samples_variable_sets_multisampling_and_refuses_a_bad_value(env_factory, monkeypatch):
-    # MVD_RENDER_SAMPLES reaches every renderer of a run, those in the actor's process included
+    # an environment variable, so that the finetune actor's and the evaluator's processes inherit it
     def frame():
         env = env_factory("reacher_single")
         env.reset(seed=0)
