@@ -26,15 +26,12 @@ if str(ROOT) not in sys.path:
 _MARK = "BENCH_ENVS "
 
 
-def _measure_here(task: str, steps: int, seed: int = 0, size: int = 64, samples: int | None = None) -> dict:
-    """Time `steps` random-policy agent steps of `task` in this process (`samples`: multisampling, if given)."""
+def _measure_here(task: str, steps: int, seed: int = 0, size: int = 64) -> dict:
+    """Time `steps` random-policy agent steps of `task` in this process, rendered as the package renders."""
     import numpy as np
 
     import mvd_pipeline  # noqa: F401  (MUJOCO_GL before mujoco)
     from mvd_pipeline.envs import make_env, rendering
-
-    if samples is not None:
-        rendering.OFFSCREEN_SAMPLES = samples
 
     t0 = time.perf_counter()
     env = make_env(task, size=size, seed=seed)
@@ -61,7 +58,7 @@ def _measure_here(task: str, steps: int, seed: int = 0, size: int = 64, samples:
         "ms_per_step": 1e3 * elapsed / steps,
         "build_s": build_s,
         "resets": resets,
-        "samples": rendering.OFFSCREEN_SAMPLES,
+        "samples": rendering.offscreen_samples(),
         "state_dim": env.state_dim,
         "fps": env.spec.fps(env.action_repeat),
     }
@@ -70,12 +67,14 @@ def _measure_here(task: str, steps: int, seed: int = 0, size: int = 64, samples:
 
 
 def measure(task: str, steps: int, seed: int = 0, size: int = 64, samples: int | None = None) -> dict:
-    """`_measure_here` in a fresh subprocess; returns its dict."""
+    """`_measure_here` in a fresh subprocess; returns its dict (`samples`: its multisampling, if given)."""
+    from mvd_pipeline.envs.rendering import RENDER_SAMPLES_VARIABLE
+
     cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", task, "--steps", str(steps),
            "--seed", str(seed), "--size", str(size)]  # fmt: skip
-    if samples is not None:
-        cmd += ["--samples", str(samples)]
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
+    if samples is not None:  # the variable every renderer reads, so a user's own setting cannot override it
+        env[RENDER_SAMPLES_VARIABLE] = str(samples)
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=3600)
     lines = [line for line in proc.stdout.splitlines() if line.startswith(_MARK)]
     if proc.returncode != 0 or not lines:
@@ -100,19 +99,20 @@ def main(argv=None) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--tasks", default=",".join(TASKS), help="comma-separated task names")
     parser.add_argument(
-        "--samples", type=int, default=None, help="offscreen multisampling [default: the package's, 0: off]"
+        "--samples",
+        type=int,
+        default=None,
+        help="offscreen multisampling [default: $MVD_RENDER_SAMPLES, else the package's; 0: off]",
     )
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     parser.add_argument("--json", action="store_true", help="print one JSON line per task instead")
     args = parser.parse_args(argv)
     if args.worker:
-        print(
-            _MARK + json.dumps(_measure_here(args.worker, args.steps, args.seed, args.size, args.samples)), flush=True
-        )
+        print(_MARK + json.dumps(_measure_here(args.worker, args.steps, args.seed, args.size)), flush=True)
         return
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
     print(f"bare env speed: random policy, {args.steps} agent steps, {args.size}x{args.size}, "
-          f"multisampling {'the package default' if args.samples is None else args.samples}, "
+          f"multisampling {'$MVD_RENDER_SAMPLES or the package default' if args.samples is None else args.samples}, "
           f"one process per task, {os.cpu_count()} CPUs, MUJOCO_GL={os.environ.get('MUJOCO_GL', 'egl')}")  # fmt: skip
     header = f"{'task':<16} {'views':<24} {'state':>5} {'fps':>5} {'steps/s':>8} {'ms/step':>8} {'build s':>8}"
     if not args.json:
