@@ -98,15 +98,20 @@ def test_reacher_arm_moves_in_the_picture(env_factory):
     assert np.abs(before.astype(int) - after.astype(int)).sum() > 0
 
 
+def reacher_frame(env_factory) -> np.ndarray:
+    """The third frame of reacher_single from seed 0 under a constant action, rendered as set now."""
+    env = env_factory("reacher_single")
+    env.reset(seed=0)
+    for _ in range(3):
+        image = env.step(np.ones(2)).images["full"]
+    return image.astype(int)
+
+
 def test_multisampling_is_the_rendering_setting_and_smooths_the_edges(env_factory, monkeypatch):
     # bench_envs.py --samples measures its cost; the package renders without it (rendering.py)
     def frame(samples):
         monkeypatch.setattr(rendering, "OFFSCREEN_SAMPLES", samples)
-        env = env_factory("reacher_single")
-        env.reset(seed=0)
-        for _ in range(3):
-            image = env.step(np.ones(2)).images["full"]
-        return image.astype(int)
+        return reacher_frame(env_factory)
 
     plain, again, smoothed = frame(0), frame(0), frame(4)
     assert np.array_equal(plain, again)
@@ -116,21 +121,16 @@ def test_multisampling_is_the_rendering_setting_and_smooths_the_edges(env_factor
 
 def test_the_render_samples_variable_sets_multisampling_and_refuses_a_bad_value(env_factory, monkeypatch):
     # an environment variable, so that the finetune actor's and the evaluator's processes inherit it
-    def frame():
-        env = env_factory("reacher_single")
-        env.reset(seed=0)
-        return env.step(np.ones(2)).images["full"]
-
-    plain = frame()
+    plain = reacher_frame(env_factory)
     monkeypatch.setattr(rendering, "OFFSCREEN_SAMPLES", 4)
-    smoothed = frame()
+    smoothed = reacher_frame(env_factory)
     assert not np.array_equal(plain, smoothed)
     monkeypatch.setattr(rendering, "OFFSCREEN_SAMPLES", 0)
     monkeypatch.setenv(rendering.RENDER_SAMPLES_VARIABLE, "4")
-    assert np.array_equal(frame(), smoothed)
+    assert np.array_equal(reacher_frame(env_factory), smoothed)
     monkeypatch.setenv(rendering.RENDER_SAMPLES_VARIABLE, "four")
     with pytest.raises(UserError, match="MVD_RENDER_SAMPLES='four' is not a number of samples"):
-        frame()
+        reacher_frame(env_factory)
 
 
 def test_pendulum_views_differ_and_both_follow_the_pole(env_factory):
