@@ -54,7 +54,7 @@ from mvd_pipeline.runs.ridge import (
     r2_by_group,
 )
 
-FEATURES = ("state", "embedding", "pixels")  # what is probed; see episode_features
+FEATURES = ("state", "posteriors", "embedding", "pixels")  # what is probed; see episode_features
 PIXEL_PROBE_SIZE = 16  # "pixels": frames average-pooled to this size (768 floats a camera)
 
 
@@ -100,7 +100,9 @@ def episode_features(
 ) -> dict[str, list[np.ndarray]]:
     """Filtered features (L, F) float32 of whole episodes, for each view subset.
 
-    kind (see FEATURES): "state", the filtered (h, z); "embedding", the present cameras' image
+    kind (see FEATURES): "state", the filtered (h, z); "posteriors", h beside each present camera's own
+    posterior before the fusion (class probabilities, or Gaussian mean and std), so that what the fusion
+    and the posterior mode lose shows against "state"; "embedding", the present cameras' image
     embeddings, no RSSM (projected into the NCE's score space where the method has one); "pixels", the
     present cameras' frames average-pooled to 16 x 16, no model: what a linear readout of the images gets.
 
@@ -180,6 +182,16 @@ def episode_features(
                     embed, prev.repeat(s, 1, 1), is_first.repeat(s, 1), wm.expert_mask(mask), sample=False
                 )
                 feat = wm.feat(h, z).float().cpu().numpy().reshape(s, b, t, -1)
+            if kind == "posteriors":
+                stats = wm.rssm.expert_posteriors(h, embed)  # every expert, unfused: (s*b, t, experts, ...)
+                experts = (
+                    torch.cat([part.flatten(3) for part in stats], -1).float().cpu().reshape(s, b, t, wm.experts, -1)
+                )
+                deter = h.float().cpu().reshape(s, b, t, -1)
+                for j, (keep, (name, _)) in enumerate(zip(keeps, subsets)):
+                    e = experts[j] if wm.stacked else experts[j][:, :, keep]
+                    out[name].extend(torch.cat([deter[j, i], e[i].flatten(1)], 1).numpy() for i in range(b))
+                continue
             for j, (name, _) in enumerate(subsets):
                 out[name].extend(feat[j, i] for i in range(b))
     finally:

@@ -163,6 +163,8 @@ def probe_run(
         "split": {"fit_episodes": fit, "score_episodes": score, "folds": folds, "steps": steps, "source": source},
         "features": {
             "state": f"(h, z) filtered with posterior modes, {agent.world_model.feat_dim} floats per step",
+            "posteriors": "h beside each present camera's own posterior before the fusion (class probabilities, "
+            "or Gaussian mean and std), h filtered with posterior modes",
             "embedding": "the present cameras' image embeddings (in the NCE's score space where there is one), no RSSM",
             "pixels": f"the present cameras' frames average-pooled to {PIXEL_PROBE_SIZE} x {PIXEL_PROBE_SIZE}, "
             "no model",
@@ -188,7 +190,12 @@ def probe_run(
         else f"R^2 of {_count(len(score), 'episode')} ({steps['score']} steps), {folds}-fold cross-validation "
         "(each episode scored by a ridge fit on the others)"
     )
-    source_of = {"state": "", "embedding": "'s image embeddings", "pixels": "'s cameras' pooled pixels (no model)"}
+    source_of = {
+        "state": "",
+        "posteriors": "'s unfused posteriors",
+        "embedding": "'s image embeddings",
+        "pixels": "'s cameras' pooled pixels (no model)",
+    }
     header = (
         f"linear probe of {path.name}'s state from {description['method']}{source_of[features]} "
         f"(step {checkpoint.step}): {how}"

@@ -12,6 +12,7 @@ import torch
 from mvd_pipeline.config import load_recipe
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.models import build_agent
+from mvd_pipeline.models.fusion import fuse_categorical_experts, fuse_gaussian_experts
 from mvd_pipeline.runs.probe import (
     cross_validated_r2,
     episode_features,
@@ -156,7 +157,7 @@ def test_the_camera_that_shows_the_state_probes_it_better(method):
     assert r2["a only"] > r2["b only"] + 0.3
 
 
-@pytest.mark.parametrize("kind", ["embedding", "pixels"])
+@pytest.mark.parametrize("kind", ["posteriors", "embedding", "pixels"])
 @pytest.mark.parametrize("method", ["mvdreaming", "dreamer"])
 def test_embeddings_and_pixels_hold_the_square_only_where_camera_a_is(method, kind):
     """The probe's model-free reference (pooled pixels) and the encoder alone, per view subset."""
@@ -173,8 +174,36 @@ def test_embeddings_and_pixels_hold_the_square_only_where_camera_a_is(method, ki
     assert r2["b only"] < 0.1, r2
 
 
+@pytest.mark.parametrize("method", ["mvdreaming", "mvdreamingv2"])
+def test_the_posteriors_are_each_cameras_own_and_fuse_into_the_probed_state(method):
+    """ "posteriors" is h beside every present camera's posterior before the fusion: fusing the "all"
+    row's two posteriors with the model's rule gives the state's z; one camera alone has one posterior."""
+    agent = _agent(method)
+    wm = agent.world_model
+    eps = _square_episodes(1, 12)
+    subsets = view_subsets(VIEWS)
+    state = episode_features(agent, eps, VIEWS, subsets)
+    posteriors = episode_features(agent, eps, VIEWS, subsets, kind="posteriors")
+    deter, width = wm.rssm.deter, (posteriors["all"][0].shape[1] - wm.rssm.deter) // 2
+    assert [posteriors[name][0].shape[1] for name in ("all", "a only", "b only")] == [deter + 2 * width] + [
+        deter + width
+    ] * 2
+    h, experts = (torch.from_numpy(x) for x in (posteriors["all"][0][:, :deter], posteriors["all"][0][:, deter:]))
+    np.testing.assert_allclose(h.numpy(), state["all"][0][:, :deter], atol=1e-6)  # the same filtering pass
+    z = torch.from_numpy(state["all"][0][:, deter:])
+    experts = experts.reshape(len(h), 2, width)  # (T, camera, stats)
+    if method == "mvdreaming":  # Gaussian: (mean, std) per camera; the mode is the fused mean
+        fused, _ = fuse_gaussian_experts(*experts.chunk(2, dim=-1))
+        np.testing.assert_allclose(fused.numpy(), z.numpy(), atol=1e-5)
+    else:  # categorical: class probabilities per camera; the mode is the fused argmax, one-hot
+        stoch, classes = wm.config.stoch, wm.config.classes
+        fused = fuse_categorical_experts(experts.reshape(len(h), 2, stoch, classes), rule=wm.config.categorical_fusion)
+        assert torch.equal(fused.argmax(-1), z.reshape(len(h), stoch, classes).argmax(-1))
+    assert not torch.allclose(experts[:, 0], experts[:, 1])  # two cameras, two different posteriors
+
+
 def test_unknown_probe_features_are_a_one_line_error():
-    with pytest.raises(UserError, match="unknown probe features 'latent'; known: state, embedding, pixels"):
+    with pytest.raises(UserError, match="unknown probe features 'latent'; known: state, posteriors, embedding, pixels"):
         episode_features(_agent("dreamer"), _square_episodes(1, 4), VIEWS, view_subsets(VIEWS), kind="latent")
 
 
@@ -261,20 +290,24 @@ def test_mvd_probe_prints_the_table_and_writes_json_and_png(tiny, mvd, tmp_path)
     split = json.loads((tmp_path / "p.json").read_text())["split"]
     assert len(split["fit_episodes"]) + len(split["score_episodes"]) == 3 and (tmp_path / "p.png").is_file()
 
-    pixels = mvd(
-        "probe",
-        str(run),
-        "--dataset",
-        str(dataset),
-        "--features",
-        "pixels",
-        "--quiet",
-        "--json",
-        str(tmp_path / "x.json"),
-    )
-    assert pixels.returncode == 0, pixels.stderr
-    assert "pooled pixels (no model)" in pixels.stdout.splitlines()[0]
-    assert "average-pooled to 16 x 16" in json.loads((tmp_path / "x.json").read_text())["features"]
+    for kind, header, described in (
+        ("pixels", "pooled pixels (no model)", "average-pooled to 16 x 16"),
+        ("posteriors", "unfused posteriors", "own posterior before the fusion"),
+    ):
+        other = mvd(
+            "probe",
+            str(run),
+            "--dataset",
+            str(dataset),
+            "--features",
+            kind,
+            "--quiet",
+            "--json",
+            str(tmp_path / "x.json"),
+        )
+        assert other.returncode == 0, other.stderr
+        assert header in other.stdout.splitlines()[0]
+        assert described in json.loads((tmp_path / "x.json").read_text())["features"]
 
 
 def test_mvd_probe_scores_every_episode_of_a_dataset_new_to_the_run(tiny, mvd, tmp_path):
