@@ -182,8 +182,9 @@ def episode_features(
                     embed, prev.repeat(s, 1, 1), is_first.repeat(s, 1), wm.expert_mask(mask), sample=False
                 )
                 feat = wm.feat(h, z).float().cpu().numpy().reshape(s, b, t, -1)
+                # every expert, unfused: (s*b, t, experts, ...)
+                stats = wm.rssm.expert_posteriors(h, embed) if kind == "posteriors" else ()
             if kind == "posteriors":
-                stats = wm.rssm.expert_posteriors(h, embed)  # every expert, unfused: (s*b, t, experts, ...)
                 experts = (
                     torch.cat([part.flatten(3) for part in stats], -1).float().cpu().reshape(s, b, t, wm.experts, -1)
                 )
