@@ -159,8 +159,9 @@ def test_the_camera_that_shows_the_state_probes_it_better(method):
 
 @pytest.mark.parametrize("kind", ["posteriors", "embedding", "pixels"])
 @pytest.mark.parametrize("method", ["mvdreaming", "dreamer"])
-def test_embeddings_and_pixels_hold_the_square_only_where_camera_a_is(method, kind):
-    """The probe's model-free reference (pooled pixels) and the encoder alone, per view subset."""
+def test_posteriors_embeddings_and_pixels_hold_the_square_only_where_camera_a_is(method, kind):
+    """Each camera's posterior, the encoder alone and the probe's model-free reference (pooled pixels),
+    per view subset."""
     eps = _square_episodes(8, 40)
     feats = episode_features(_agent(method), eps, VIEWS, view_subsets(VIEWS), kind=kind)
     states = [e["state"] for e in eps]
@@ -176,8 +177,8 @@ def test_embeddings_and_pixels_hold_the_square_only_where_camera_a_is(method, ki
 
 @pytest.mark.parametrize("method", ["mvdreaming", "mvdreamingv2"])
 def test_the_posteriors_are_each_cameras_own_and_fuse_into_the_probed_state(method):
-    """ "posteriors" is h beside every present camera's posterior before the fusion: fusing the "all"
-    row's two posteriors with the model's rule gives the state's z; one camera alone has one posterior."""
+    """The posteriors features are h beside every present camera's posterior before the fusion: fusing
+    the "all" row's two posteriors with the model's rule gives the state's z; one camera has one."""
     agent = _agent(method)
     wm = agent.world_model
     eps = _square_episodes(1, 12)
@@ -294,7 +295,7 @@ def test_mvd_probe_prints_the_table_and_writes_json_and_png(tiny, mvd, tmp_path)
         ("pixels", "pooled pixels (no model)", "average-pooled to 16 x 16"),
         ("posteriors", "unfused posteriors", "own posterior before the fusion"),
     ):
-        other = mvd(
+        probed = mvd(
             "probe",
             str(run),
             "--dataset",
@@ -305,8 +306,8 @@ def test_mvd_probe_prints_the_table_and_writes_json_and_png(tiny, mvd, tmp_path)
             "--json",
             str(tmp_path / "x.json"),
         )
-        assert other.returncode == 0, other.stderr
-        assert header in other.stdout.splitlines()[0]
+        assert probed.returncode == 0, probed.stderr
+        assert header in probed.stdout.splitlines()[0]
         assert described in json.loads((tmp_path / "x.json").read_text())["features"]
 
 
