@@ -120,6 +120,11 @@ def episode_features(
     keeps = [torch.tensor([view in present for view in views], dtype=torch.bool) for _, present in subsets]
     if any(not bool(k.any()) for k in keeps):
         raise UserError("a view subset names none of the model's cameras; at least one view is needed")
+
+    def subset_experts(per_expert: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
+        """(b, t, experts, ...) -> the subset's cameras: PoE experts by `keep`; a stacked model's one expert."""
+        return per_expert if wm.stacked else per_expert[:, :, keep]
+
     was_training = agent.training
     agent.eval()
     try:
@@ -174,23 +179,24 @@ def episode_features(
                         .reshape(s, b, t, wm.experts, -1)
                     )
                 for j, (keep, (name, _)) in enumerate(zip(keeps, subsets)):
-                    e = embed[j] if wm.stacked else embed[j][:, :, keep]
+                    e = subset_experts(embed[j], keep)
                     out[name].extend(e[i].reshape(t, -1).numpy() for i in range(b))
                 continue
             with agent.autocast():
                 h, z, _, _ = wm.rssm.observe(
                     embed, prev.repeat(s, 1, 1), is_first.repeat(s, 1), wm.expert_mask(mask), sample=False
                 )
-                feat = wm.feat(h, z).float().cpu().numpy().reshape(s, b, t, -1)
-                # every expert, unfused: (s*b, t, experts, ...)
-                stats = wm.rssm.expert_posteriors(h, embed) if kind == "posteriors" else ()
+                if kind == "posteriors":  # every expert, unfused: (s*b, t, experts, ...)
+                    stats = wm.rssm.expert_posteriors(h, embed)
+                else:
+                    feat = wm.feat(h, z).float().cpu().numpy().reshape(s, b, t, -1)
             if kind == "posteriors":
                 experts = (
                     torch.cat([part.flatten(3) for part in stats], -1).float().cpu().reshape(s, b, t, wm.experts, -1)
                 )
                 deter = h.float().cpu().reshape(s, b, t, -1)
                 for j, (keep, (name, _)) in enumerate(zip(keeps, subsets)):
-                    e = experts[j] if wm.stacked else experts[j][:, :, keep]
+                    e = subset_experts(experts[j], keep)
                     out[name].extend(torch.cat([deter[j, i], e[i].flatten(1)], 1).numpy() for i in range(b))
                 continue
             for j, (name, _) in enumerate(subsets):
