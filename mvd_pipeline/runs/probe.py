@@ -54,7 +54,7 @@ from mvd_pipeline.runs.ridge import (
     r2_by_group,
 )
 
-FEATURES = ("state", "posteriors", "embedding", "pixels")  # what is probed; see episode_features
+FEATURES = ("state", "fused", "posteriors", "embedding", "pixels")  # what is probed; see episode_features
 PIXEL_PROBE_SIZE = 16  # "pixels": frames average-pooled to this size (768 floats a camera)
 
 
@@ -100,9 +100,10 @@ def episode_features(
 ) -> dict[str, list[np.ndarray]]:
     """Filtered features (L, F) float32 of whole episodes, for each view subset.
 
-    kind (see FEATURES): "state", the filtered (h, z); "posteriors", h beside each present camera's own
-    posterior before the fusion (class probabilities, or Gaussian mean and std), so that what the fusion
-    and the posterior mode lose shows against "state"; "embedding", the present cameras' image
+    kind (see FEATURES): "state", the filtered (h, z); "fused", h beside the fused posterior before its
+    mode is taken (class probabilities, or Gaussian mean and std), so that what the mode loses shows
+    against "state"; "posteriors", h beside each present camera's own posterior before the fusion, so
+    that what the fusion loses shows against "fused"; "embedding", the present cameras' image
     embeddings, no RSSM (projected into the NCE's score space where the method has one); "pixels", the
     present cameras' frames average-pooled to 16 x 16, no model: what a linear readout of the images gets.
 
@@ -183,13 +184,14 @@ def episode_features(
                     out[name].extend(e[i].reshape(t, -1).numpy() for i in range(b))
                 continue
             with agent.autocast():
-                h, z, _, _ = wm.rssm.observe(
+                h, z, post, _ = wm.rssm.observe(
                     embed, prev.repeat(s, 1, 1), is_first.repeat(s, 1), wm.expert_mask(mask), sample=False
                 )
                 if kind == "posteriors":  # every expert, unfused: (s*b, t, experts, ...)
                     stats = wm.rssm.expert_posteriors(h, embed)
                 else:
-                    feat = wm.feat(h, z).float().cpu().numpy().reshape(s, b, t, -1)
+                    feat = wm.feat(h, z) if kind == "state" else torch.cat([h, *(p.flatten(2) for p in post)], -1)
+                    feat = feat.float().cpu().numpy().reshape(s, b, t, -1)
             if kind == "posteriors":
                 experts = (
                     torch.cat([part.flatten(3) for part in stats], -1).float().cpu().reshape(s, b, t, wm.experts, -1)

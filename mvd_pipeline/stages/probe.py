@@ -163,6 +163,8 @@ def probe_run(
         "split": {"fit_episodes": fit, "score_episodes": score, "folds": folds, "steps": steps, "source": source},
         "features": {
             "state": f"(h, z) filtered with posterior modes, {agent.world_model.feat_dim} floats per step",
+            "fused": "h beside the fused posterior before its mode is taken (class probabilities, or Gaussian "
+            "mean and std), h filtered with posterior modes",
             "posteriors": "h beside each present camera's own posterior before the fusion (class probabilities, "
             "or Gaussian mean and std), h filtered with posterior modes",
             "embedding": "the present cameras' image embeddings (in the NCE's score space where there is one), no RSSM",
@@ -192,6 +194,7 @@ def probe_run(
     )
     source_of = {
         "state": "",
+        "fused": "'s fused posterior (before its mode)",
         "posteriors": "'s unfused posteriors",
         "embedding": "'s image embeddings",
         "pixels": "'s cameras' pooled pixels (no model)",

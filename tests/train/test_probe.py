@@ -157,11 +157,11 @@ def test_the_camera_that_shows_the_state_probes_it_better(method):
     assert r2["a only"] > r2["b only"] + 0.3
 
 
-@pytest.mark.parametrize("kind", ["posteriors", "embedding", "pixels"])
+@pytest.mark.parametrize("kind", ["fused", "posteriors", "embedding", "pixels"])
 @pytest.mark.parametrize("method", ["mvdreaming", "dreamer"])
 def test_posteriors_embeddings_and_pixels_hold_the_square_only_where_camera_a_is(method, kind):
-    """Each camera's posterior, the encoder alone and the probe's model-free reference (pooled pixels),
-    per view subset."""
+    """The fused posterior, each camera's posterior, the encoder alone and the probe's model-free
+    reference (pooled pixels), per view subset."""
     eps = _square_episodes(8, 40)
     feats = episode_features(_agent(method), eps, VIEWS, view_subsets(VIEWS), kind=kind)
     states = [e["state"] for e in eps]
@@ -178,13 +178,15 @@ def test_posteriors_embeddings_and_pixels_hold_the_square_only_where_camera_a_is
 @pytest.mark.parametrize("method", ["mvdreaming", "mvdreamingv2"])
 def test_the_posteriors_are_each_cameras_own_and_fuse_into_the_probed_state(method):
     """The posteriors features are h beside every present camera's posterior before the fusion: fusing
-    the "all" row's two posteriors with the model's rule gives the state's z; one camera has one."""
+    the "all" row's two posteriors with the model's rule gives the fused features and the state's z;
+    one camera has one, and there the fused features are that camera's posterior."""
     agent = _agent(method)
     wm = agent.world_model
     eps = _square_episodes(1, 12)
     subsets = view_subsets(VIEWS)
     state = episode_features(agent, eps, VIEWS, subsets)
     posteriors = episode_features(agent, eps, VIEWS, subsets, kind="posteriors")
+    fused_rows = episode_features(agent, eps, VIEWS, subsets, kind="fused")
     deter, width = wm.rssm.deter, (posteriors["all"][0].shape[1] - wm.rssm.deter) // 2
     assert [posteriors[name][0].shape[1] for name in ("all", "a only", "b only")] == [deter + 2 * width] + [
         deter + width
@@ -194,17 +196,21 @@ def test_the_posteriors_are_each_cameras_own_and_fuse_into_the_probed_state(meth
     z = torch.from_numpy(state["all"][0][:, deter:])
     experts = experts.reshape(len(h), 2, width)  # (T, camera, stats)
     if method == "mvdreaming":  # Gaussian: (mean, std) per camera; the mode is the fused mean
-        fused, _ = fuse_gaussian_experts(*experts.chunk(2, dim=-1))
-        np.testing.assert_allclose(fused.numpy(), z.numpy(), atol=1e-5)
+        fused = torch.cat(fuse_gaussian_experts(*experts.chunk(2, dim=-1)), -1)
+        np.testing.assert_allclose(fused[:, : width // 2].numpy(), z.numpy(), atol=1e-5)
     else:  # categorical: class probabilities per camera; the mode is the fused argmax, one-hot
         stoch, classes = wm.config.stoch, wm.config.classes
         fused = fuse_categorical_experts(experts.reshape(len(h), 2, stoch, classes), rule=wm.config.categorical_fusion)
         assert torch.equal(fused.argmax(-1), z.reshape(len(h), stoch, classes).argmax(-1))
+        fused = fused.flatten(1)
+    np.testing.assert_allclose(fused_rows["all"][0], torch.cat([h, fused], 1).numpy(), atol=1e-5)
+    for name in ("a only", "b only"):  # one camera: nothing to fuse
+        np.testing.assert_allclose(fused_rows[name][0], posteriors[name][0], atol=1e-5)
     assert not torch.allclose(experts[:, 0], experts[:, 1])  # two cameras, two different posteriors
 
 
 def test_unknown_probe_features_are_a_one_line_error():
-    with pytest.raises(UserError, match="unknown probe features 'latent'; known: state, posteriors, embedding, pixels"):
+    with pytest.raises(UserError, match="unknown probe features 'latent'; known: state, fused, posteriors, embedding, pixels"):
         episode_features(_agent("dreamer"), _square_episodes(1, 4), VIEWS, view_subsets(VIEWS), kind="latent")
 
 
@@ -294,6 +300,7 @@ def test_mvd_probe_prints_the_table_and_writes_json_and_png(tiny, mvd, tmp_path)
     for kind, header, described in (
         ("pixels", "pooled pixels (no model)", "average-pooled to 16 x 16"),
         ("posteriors", "unfused posteriors", "own posterior before the fusion"),
+        ("fused", "fused posterior (before its mode)", "fused posterior before its mode is taken"),
     ):
         probed = mvd(
             "probe",
