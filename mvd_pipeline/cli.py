@@ -423,7 +423,8 @@ def probe(
         str,
         typer.Option(
             help="What is probed: state (the filtered latent), fused (h and the fused posterior before its mode "
-            "is taken), posteriors (h and each camera's own posterior, before the fusion), embedding (the encoder's output, no RSSM) or pixels (the frames pooled to "
+            "is taken), posteriors (h and each camera's own posterior, before the fusion), embedding (the "
+            "encoder's output, no RSSM) or pixels (the frames pooled to "
             "16 x 16, no model)."
         ),
     ] = "state",

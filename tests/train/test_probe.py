@@ -210,7 +210,8 @@ def test_the_posteriors_are_each_cameras_own_and_fuse_into_the_probed_state(meth
 
 
 def test_unknown_probe_features_are_a_one_line_error():
-    with pytest.raises(UserError, match="unknown probe features 'latent'; known: state, fused, posteriors, embedding, pixels"):
+    known = "state, fused, posteriors, embedding, pixels"
+    with pytest.raises(UserError, match=f"unknown probe features 'latent'; known: {known}"):
         episode_features(_agent("dreamer"), _square_episodes(1, 4), VIEWS, view_subsets(VIEWS), kind="latent")
 
 
