@@ -159,7 +159,7 @@ def test_the_camera_that_shows_the_state_probes_it_better(method):
 
 @pytest.mark.parametrize("kind", ["fused", "posteriors", "embedding", "pixels"])
 @pytest.mark.parametrize("method", ["mvdreaming", "dreamer"])
-def test_posteriors_embeddings_and_pixels_hold_the_square_only_where_camera_a_is(method, kind):
+def test_fused_posteriors_embeddings_and_pixels_hold_the_square_only_where_camera_a_is(method, kind):
     """The fused posterior, each camera's posterior, the encoder alone and the probe's model-free
     reference (pooled pixels), per view subset."""
     eps = _square_episodes(8, 40)
