@@ -401,6 +401,28 @@ def evaluate(
 
 @app.command()
 @_one_line_errors
+def compare(
+    summaries: Annotated[list[Path], typer.Argument(help="`mvd eval --json` summaries of agent A (one per pair).")],
+    against: Annotated[
+        list[Path],
+        typer.Option(help="The summary of agent B for each A, in the same order (repeat the option)."),
+    ],
+    json_out: Annotated[Path | None, typer.Option("--json", help="Also write the comparison here.")] = None,
+):
+    """A against B on the same evaluation seeds: the paired difference of returns and its standard error."""
+    from mvd_pipeline.stages.compare import compare as compare_evaluations
+
+    if json_out is not None:
+        check_writable(json_out, "give --json a path you can write")
+    comparison = compare_evaluations(summaries, against)
+    for line in comparison.lines():
+        typer.echo(line)
+    if json_out is not None:
+        typer.echo(f"summary {write_json_atomic(json_out, comparison.to_dict())}")
+
+
+@app.command()
+@_one_line_errors
 def probe(
     run: RunArgument,
     dataset: Annotated[str, typer.Option(help="Dataset folder or Hub repo id USER/NAME with observation.state.")],

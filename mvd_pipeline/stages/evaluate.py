@@ -48,6 +48,8 @@ class EvalResult:
     probe_r2: dict[str, float | None] | None = None  # linear probe of the state, per group (None: not run)
     probe_note: str | None = None  # how it was computed, or why it was skipped
     action_repeat: int | None = None  # the checkpoint's (None: the task's default)
+    seed: int = EVAL_SEED  # episode i was played on seed + i: what `mvd compare` pairs on
+    episode_steps: int | None = None  # the cap on agent steps (None: the task's full episode)
 
     @property
     def mean(self) -> float:
@@ -191,6 +193,8 @@ def evaluate(
         probe_r2=probe_r2,
         probe_note=probe_note,
         action_repeat=action_repeat,
+        seed=seed,
+        episode_steps=episode_steps,
     )
 
 
