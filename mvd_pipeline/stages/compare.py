@@ -32,14 +32,8 @@ class Evaluation:
     step: int
     returns: list[float]
     pairing: dict
-
-    @property
-    def mean(self) -> float:
-        return float(np.mean(self.returns))
-
-    @property
-    def std(self) -> float:
-        return float(np.std(self.returns))
+    mean: float
+    std: float
 
 
 @dataclass
@@ -89,10 +83,7 @@ class Comparison:
 
     def to_dict(self) -> dict:
         return {
-            "pairs": [
-                {"a": asdict(a) | {"mean": a.mean}, "b": asdict(b) | {"mean": b.mean}, "paired": asdict(p)}
-                for a, b, p in self.pairs
-            ],
+            "pairs": [{"a": asdict(a), "b": asdict(b), "paired": asdict(p)} for a, b, p in self.pairs],
             "pooled": asdict(self.pooled),
         }
 
@@ -111,7 +102,8 @@ def read_evaluation(path: Path) -> Evaluation:
     if not returns:
         raise UserError(f"{path} holds no episodes; evaluate with --episodes 1 or more")
     pairing = {key: result.get(key, default) for key, default in PAIRING_KEYS.items()}
-    return Evaluation(str(path), result.get("method", "?"), int(result.get("step", -1)), returns, pairing)
+    method, step = result.get("method", "?"), int(result.get("step", -1))
+    return Evaluation(str(path), method, step, returns, pairing, float(np.mean(returns)), float(np.std(returns)))
 
 
 def _check_paired(a: Evaluation, b: Evaluation) -> None:

@@ -9,6 +9,7 @@ import pytest
 
 from mvd_pipeline.runs.checkpoint import load_checkpoint
 from mvd_pipeline.stages.collect import CollectConfig, collect
+from mvd_pipeline.stages.evaluate import EVAL_SEED
 
 pytestmark = pytest.mark.slow  # end to end through simulators and training
 
@@ -112,6 +113,7 @@ def test_finetune_appends_episodes_resumes_and_eval_writes_json_and_video(pretra
     summary = json.loads((out / "eval" / "pendulum_dual-all.json").read_text())["results"][0]
     assert summary["episodes"] == 2 and len(summary["returns"]) == 2
     assert summary["mean"] == pytest.approx(np.mean(summary["returns"]))
+    assert (summary["seed"], summary["episode_steps"]) == (EVAL_SEED, STEPS)  # what `mvd compare` pairs on
     import av
 
     with av.open(str(video)) as container:
