@@ -10,17 +10,17 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 import numpy as np
 
 from mvd_pipeline.errors import UserError
-from mvd_pipeline.stages.evaluate import EVAL_SEED
+from mvd_pipeline.stages.evaluate import EvalResult
 
 # What must agree for episode i of two summaries to be the same episode. Summaries written before
-# `seed` and `episode_steps` were recorded were always played from EVAL_SEED, uncapped.
-PAIRING_KEYS = {"task": None, "seed": EVAL_SEED, "episode_steps": None, "action_repeat": None}
+# `seed` and `episode_steps` were recorded get EvalResult's defaults, which is how they were played.
+PAIRING = ("task", "seed", "episode_steps", "action_repeat")
 
 
 @dataclass
@@ -28,12 +28,7 @@ class Evaluation:
     """The first result of one `mvd eval` summary (the agent with the cameras asked for)."""
 
     path: str
-    method: str
-    step: int
-    returns: list[float]
-    pairing: dict
-    mean: float
-    std: float
+    result: EvalResult
 
 
 @dataclass
@@ -70,52 +65,61 @@ class Comparison:
         out = []
         for a, b, paired in self.pairs:
             for side, e in (("A", a), ("B", b)):
+                r = e.result
                 out.append(
-                    f"{side} {e.path}: {e.method} step {e.step}, return {e.mean:.1f} +- {e.std:.1f} "
-                    f"over {len(e.returns)} episodes"
+                    f"{side} {e.path}: {r.method} step {r.step}, return {r.mean:.1f} +- {r.std:.1f} "
+                    f"over {len(r.returns)} episodes"
                 )
             out.append(f"  A - B on the same seeds: {paired.line()}")
         if len(self.pairs) > 1:
-            a_mean = np.mean([r for a, _, _ in self.pairs for r in a.returns])
-            b_mean = np.mean([r for _, b, _ in self.pairs for r in b.returns])
+            a_mean = np.mean([r for a, _, _ in self.pairs for r in a.result.returns])
+            b_mean = np.mean([r for _, b, _ in self.pairs for r in b.result.returns])
             out.append(f"all {len(self.pairs)} pairs: A {a_mean:.1f}, B {b_mean:.1f}; A - B {self.pooled.line()}")
         return out
 
     def to_dict(self) -> dict:
         return {
-            "pairs": [{"a": asdict(a), "b": asdict(b), "paired": asdict(p)} for a, b, p in self.pairs],
+            "pairs": [
+                {
+                    "a": {"path": a.path, **a.result.to_dict()},
+                    "b": {"path": b.path, **b.result.to_dict()},
+                    "paired": asdict(p),
+                }
+                for a, b, p in self.pairs
+            ],
             "pooled": asdict(self.pooled),
         }
 
 
 def read_evaluation(path: Path) -> Evaluation:
+    names = {f.name for f in fields(EvalResult)}
     try:
         summary = json.loads(Path(path).read_text())
-        result = summary["results"][0]
-        returns = [float(r) for r in result["returns"]]
+        result = EvalResult(**{k: v for k, v in summary["results"][0].items() if k in names})
+        result.returns = [float(r) for r in result.returns]
     except FileNotFoundError:
         raise UserError(f"{path} does not exist; give the JSON that `mvd eval --json` wrote") from None
-    except (OSError, ValueError, KeyError, IndexError, TypeError):  # unreadable, not JSON, or not its shape
+    # unreadable, not JSON, or not its shape (no results[0], a field missing, a return not a number)
+    except (OSError, ValueError, KeyError, IndexError, TypeError, AttributeError):
         raise UserError(
-            f"{path} is not an `mvd eval` summary (no results[0].returns); give the JSON it writes"
+            f"{path} is not an `mvd eval` summary (no results[0] with its returns); give the JSON it writes"
         ) from None
-    if not returns:
+    if not result.returns:
         raise UserError(f"{path} holds no episodes; evaluate with --episodes 1 or more")
-    pairing = {key: result.get(key, default) for key, default in PAIRING_KEYS.items()}
-    method, step = result.get("method", "?"), int(result.get("step", -1))
-    return Evaluation(str(path), method, step, returns, pairing, float(np.mean(returns)), float(np.std(returns)))
+    return Evaluation(str(path), result)
 
 
 def _check_paired(a: Evaluation, b: Evaluation) -> None:
-    for key in PAIRING_KEYS:
-        if a.pairing[key] != b.pairing[key]:
+    for key in PAIRING:
+        mine, theirs = getattr(a.result, key), getattr(b.result, key)
+        if mine != theirs:
             raise UserError(
-                f"{a.path} and {b.path} were not played on the same episodes ({key} {a.pairing[key]!r} against "
-                f"{b.pairing[key]!r}); evaluate both with the same task and settings"
+                f"{a.path} and {b.path} were not played on the same episodes ({key} {mine!r} against "
+                f"{theirs!r}); evaluate both with the same task and settings"
             )
-    if len(a.returns) != len(b.returns):
+    if len(a.result.returns) != len(b.result.returns):
         raise UserError(
-            f"{a.path} has {len(a.returns)} episodes and {b.path} {len(b.returns)}; "
+            f"{a.path} has {len(a.result.returns)} episodes and {b.path} {len(b.result.returns)}; "
             "evaluate both with the same --episodes"
         )
 
@@ -130,7 +134,7 @@ def compare(a_paths: list[Path], b_paths: list[Path]) -> Comparison:
     for a_path, b_path in zip(a_paths, b_paths):
         a, b = read_evaluation(a_path), read_evaluation(b_path)
         _check_paired(a, b)
-        d = np.asarray(a.returns) - np.asarray(b.returns)
+        d = np.asarray(a.result.returns) - np.asarray(b.result.returns)
         pairs.append((a, b, Paired.of(d)))
         differences.append(d)
     return Comparison(pairs, Paired.of(np.concatenate(differences)))
