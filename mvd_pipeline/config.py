@@ -43,6 +43,10 @@ class TrainConfig:
     batch_size: int = 16  # DreamerV2 DMC: 16 sequences of 50
     seq_len: int = 50
     train_behavior: bool = True  # also learn the actor-critic in imagination while pretraining
+    # Contrastive methods, `mvd pretrain` only: the first this-many of `steps` train only the encoder, by an
+    # InfoNCE between the views' embeddings (WorldModel.encoder_warmup_loss), so the RSSM starts from an
+    # encoder that already tells frames apart (issue 25). 0: off, as the paper.
+    encoder_warmup: int = 0
     log_every: int = 100
     eval_every: int = 5_000  # held-out metrics and the Fig. 8 picture
     checkpoint_every: int = 5_000

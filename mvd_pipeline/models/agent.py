@@ -254,9 +254,25 @@ class Learner:
         self.agent.train()
         start, metrics = self.train_world_model(batch)
         metrics.update(self.train_behavior(start))
-        names = list(metrics)
-        values = torch.stack([metrics[k].detach().float().reshape(()) for k in names]).tolist()  # one sync
-        return dict(zip(names, values))
+        return metric_values(metrics)
+
+    def train_encoder(self, batch: dict) -> dict[str, float]:
+        """One update of the encoder warm start (train.encoder_warmup): the embeddings' InfoNCE moves only
+        the encoder and the NCE's embedding projection (the other parameters get no gradient, so Adam
+        leaves them); the RSSM, the heads and the actor-critic wait for the full updates."""
+        self.agent.train()
+        opt = self.optimizers["model"]
+        opt.zero_grad(set_to_none=True)
+        with self.agent.autocast():
+            loss, metrics = self.agent.world_model.encoder_warmup_loss(batch)
+        loss.backward()
+        self._sync(self.model_params)
+        metrics["model_grad_norm"] = torch.nn.utils.clip_grad_norm_(
+            self.model_params, self.agent.config.world_model.grad_clip
+        )
+        opt.step()
+        self.agent.world_model.update_target_encoder()
+        return metric_values(metrics)
 
     def state_dict(self) -> dict:
         return {
@@ -268,6 +284,12 @@ class Learner:
         self.agent.load_state_dict(state["agent"])
         for k, opt in self.optimizers.items():
             opt.load_state_dict(state["optimizers"][k])
+
+
+def metric_values(metrics: dict[str, torch.Tensor]) -> dict[str, float]:
+    """0-d metric tensors -> floats, with one host sync."""
+    names = list(metrics)
+    return dict(zip(names, torch.stack([metrics[k].detach().float().reshape(()) for k in names]).tolist()))
 
 
 def _adam(params, lr: float, eps: float, weight_decay: float) -> torch.optim.Optimizer:

@@ -174,24 +174,47 @@ class ContrastiveHead(nn.Module):
             valid.append(ok)
         return torch.stack(anchors), torch.stack(valid)
 
-    def per_view_loss(self, view_feat, crop_embed, target_mask=None):
+    def excluded(self, b: int, t: int, within_sequence: bool, device) -> torch.Tensor | None:
+        """(B*T, B*T) bool: the steps that are no negative of a step (its near neighbours, and with
+        within_sequence every other sequence's), or None."""
+        excluded = neighbours(b, t, self.exclude_window, device)
+        if within_sequence:
+            others = other_sequences(b, t, device)
+            excluded = others if excluded is None else excluded | others
+        return excluded
+
+    def per_view_loss(
+        self,
+        view_feat,
+        crop_embed,
+        target_mask=None,
+        anchor_proj=None,
+        own_view=False,
+        within_sequence=False,
+        standardize=None,
+    ):
         """The per-view reading of Fig. 2: each view's own posterior state (B, T, V, F) scored against
-        the OTHER views' crops at its step; negatives are all other steps of every view. Returns
-        (loss, accuracy), 0-d."""
+        the OTHER views' crops at its step (also its own with own_view); negatives are all other steps
+        of every view (within_sequence: of the anchor's own sequence only). anchor_proj projects the
+        anchors (default the state projection; the encoder warm start scores embeddings with the
+        embedding projection); standardize (None: the head's setting). Returns (loss, accuracy), 0-d."""
         b, t, v = crop_embed.shape[:3]
-        anchors = self.state_proj(view_feat).reshape(b * t, v, -1).transpose(0, 1)  # (V, N, P)
+        project = self.state_proj if anchor_proj is None else anchor_proj
+        anchors = project(view_feat).reshape(b * t, v, -1).transpose(0, 1)  # (V, N, P)
         targets = self.embed_proj(crop_embed).reshape(b * t, v, -1)
-        others = ~torch.eye(v, dtype=torch.bool, device=crop_embed.device)[:, None, :]  # (V, 1, V)
+        eye = torch.eye(v, dtype=torch.bool, device=crop_embed.device)
+        positives = (torch.ones_like(eye) if own_view else ~eye)[:, None, :]  # (V, 1, V)
         mask = None if target_mask is None else target_mask.reshape(b * t, v)
         valid = None if mask is None else mask.T  # an absent view has no state of its own
+        excluded = self.excluded(b, t, within_sequence, crop_embed.device)
         loss, accuracy = multiview_info_nce(
             anchors,
             targets,
             mask,
             valid,
-            positive_mask=others,
-            standardize=self.standardize,
-            excluded=neighbours(b, t, self.exclude_window, crop_embed.device),
+            positive_mask=positives,
+            standardize=self.standardize if standardize is None else standardize,
+            excluded=excluded,
             temperature=self.temperature,
         )
         return loss.mean(), accuracy.mean()
@@ -213,11 +236,7 @@ class ContrastiveHead(nn.Module):
         within_sequence: the negatives are the other steps of the anchor's own sequence only.
         Returns (loss per k (K+1,), accuracy per k (K+1,))."""
         anchors, valid, targets = projected
-        device = targets.device
-        excluded = neighbours(b, t, self.exclude_window, device)
-        if within_sequence:
-            others = other_sequences(b, t, device)
-            excluded = others if excluded is None else excluded | others
+        excluded = self.excluded(b, t, within_sequence, targets.device)
         return multiview_info_nce(
             anchors,
             targets,

@@ -178,6 +178,53 @@ class WorldModel(nn.Module):
         shift = sequence_shift(b, t, self.experts, c.crop_pad, x.device) if c.crop_shift == "sequence" else None
         return random_shift(x, c.crop_pad, shift)
 
+    # ----- encoder warm start (train.encoder_warmup) -----
+
+    def check_encoder_warmup(self) -> None:
+        """One line before any work: the warm start is an InfoNCE, for the contrastive methods."""
+        if not self.contrastive:
+            raise UserError("train.encoder_warmup is a contrastive warm start; this method reconstructs: set it to 0")
+
+    def encoder_warmup_loss(self, batch: dict):
+        """InfoNCE between image embeddings alone, no state: each view's embedding at a step against every
+        view's at that step (its own image, or its crop when crop_pad > 0), the other steps as negatives,
+        with the within-sequence term at nce_sequence_scale. Trains the encoder and the NCE's embedding
+        projection before the RSSM reads them: a fresh state's NCE gradient at the encoder is noise
+        (issue 25). The features are always standardised over the batch: reacher frames differ in a few
+        pixels, and on them this loss sat at chance for 80 updates without it and reached 36% accuracy
+        with it (the other views alone as positives stayed at chance either way). Returns (loss, metrics)."""
+        c = self.config
+        device = next(self.parameters()).device
+        images = batch["images"].to(device, non_blocking=True)
+        b, t = images.shape[:2]
+        view_mask = batch.get("view_mask")
+        view_mask = None if view_mask is None else view_mask.to(device, non_blocking=True).bool()
+        x = self.encoder_input(images, view_mask)
+        embed = self.encoder(x).reshape(b, t, self.experts, -1)
+        crop_embed = self.encoder(self.crops(x, b, t)).reshape(b, t, self.experts, -1) if c.crop_pad > 0 else embed
+        head, mask = self.contrastive_head, self.expert_mask(view_mask)
+
+        def nce(within_sequence: bool):
+            return head.per_view_loss(
+                embed,
+                crop_embed,
+                mask,
+                head.embed_proj,
+                own_view=True,
+                within_sequence=within_sequence,
+                standardize=True,
+            )
+
+        loss, accuracy = nce(False)
+        metrics = {"warmup_nce": loss, "warmup_nce_accuracy": accuracy}
+        if c.nce_sequence_scale > 0:
+            within, within_accuracy = nce(True)
+            metrics["warmup_nce_within_sequence"] = within
+            metrics["warmup_nce_within_sequence_accuracy"] = within_accuracy
+            loss = loss + c.nce_sequence_scale * within
+        metrics["model_loss"] = loss
+        return loss, metrics
+
     # ----- training loss -----
 
     def loss(self, batch: dict, probe_decoder: bool | None = None):

@@ -28,6 +28,7 @@ from mvd_pipeline.data.hub import open_dataset
 from mvd_pipeline.data.sampler import SequenceSampler
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.models import Learner, build_agent, get_method
+from mvd_pipeline.models.agent import metric_values
 from mvd_pipeline.models.methods import min_views
 from mvd_pipeline.progress import StepProgress, console
 from mvd_pipeline.runs.checkpoint import (
@@ -123,13 +124,14 @@ def init_distributed(device: torch.device) -> Distributed:
 # ---------------------------------------------------------------------------------------------
 
 
-def _update(learner, batch: dict, train_behavior: bool) -> dict[str, float]:
+def _update(learner, batch: dict, train_behavior: bool, warm_start: bool) -> dict[str, float]:
+    if warm_start:
+        return learner.train_encoder(batch)
     if train_behavior:
         return learner.update(batch)
     learner.agent.train()
     _, metrics = learner.train_world_model(batch)
-    names = list(metrics)
-    return dict(zip(names, torch.stack([metrics[k].detach().float().reshape(()) for k in names]).tolist()))
+    return metric_values(metrics)
 
 
 def pretrain(
@@ -154,6 +156,11 @@ def _pretrain(
     train = recipe.train
     if train.steps < 1 or train.batch_size < 1 or train.seq_len < 2:
         raise UserError("train.steps and train.batch_size must be >= 1 and train.seq_len >= 2")
+    if not 0 <= train.encoder_warmup < train.steps:
+        raise UserError(
+            f"train.encoder_warmup is {train.encoder_warmup}; it counts within train.steps ({train.steps}): "
+            "use 0 (off) or fewer updates than that"
+        )
     out = Path(out)
     previous = resume_point(out, resume)
     checkpoint = load_checkpoint(previous) if previous is not None else None
@@ -184,6 +191,8 @@ def _pretrain(
     agent = build_agent(recipe.method, len(cache.views), cache.action_dim, cache.image_size, agent_config)
     if checkpoint is not None:
         check_same_model(agent, checkpoint, f"resume {out}")
+    if train.encoder_warmup > 0:
+        agent.world_model.check_encoder_warmup()
     learner = Learner(agent)
     learner.gradient_sync = dist.average_gradients
     step = 0
@@ -250,7 +259,7 @@ def _pretrain(
             out_of_time = False
             final = step >= train.steps  # a resumed run that already finished trains no more
             while not final:
-                metrics = _update(learner, sampler.sample(), train.train_behavior)
+                metrics = _update(learner, sampler.sample(), train.train_behavior, step < train.encoder_warmup)
                 step += 1
                 check_finite(metrics, step, last)
                 bar.update(step, progress_info(metrics))

@@ -79,3 +79,28 @@ def test_a_few_dozen_updates_on_reacher_frames_leave_the_nce_chance(reacher_batc
     blank = {**reacher_batch, "images": torch.zeros_like(reacher_batch["images"])}
     nce, chance = nce_after(blank, 10)
     assert nce > chance - 0.01, (nce, chance)
+
+
+def warm_start(batch: dict, updates: int) -> tuple[Learner, dict[str, float]]:
+    world_model = dataclasses.replace(load_recipe("learn_small").agent.world_model, nce_sequence_scale=1.0)
+    learner = Learner(fresh_agent(batch, world_model=world_model))
+    for _ in range(updates):
+        metrics = learner.train_encoder(batch)
+    return learner, metrics
+
+
+def test_the_encoder_warm_start_tells_reacher_frames_apart_and_moves_only_the_encoder(reacher_batch):
+    # train.encoder_warmup: the embeddings' InfoNCE alone. Within a sequence the target and the scene are
+    # constant, so telling its steps apart takes the arm. Chance: a positive against the other 15 steps'
+    # 2 views. Measured 3.29 after 40 updates (chance 3.43); frames all alike stay at 3.434.
+    chance = math.log(2 * (STEPS - 1) + 1)
+    learner, metrics = warm_start(reacher_batch, 40)
+    assert metrics["warmup_nce_within_sequence"] < chance - 0.1, (metrics, chance)
+    fresh = fresh_agent(reacher_batch, world_model=learner.agent.config.world_model).state_dict()
+    moved = {name for name, p in learner.agent.state_dict().items() if not torch.equal(p, fresh[name])}
+    assert all(n.startswith(("world_model.encoder.", "world_model.contrastive_head.embed_proj.")) for n in moved), moved
+    assert any(n.startswith("world_model.encoder.") for n in moved), moved
+    # frames all alike cannot be told apart: the bound can fail
+    blank = {**reacher_batch, "images": torch.zeros_like(reacher_batch["images"])}
+    _, metrics = warm_start(blank, 40)
+    assert metrics["warmup_nce_within_sequence"] > chance - 0.01, (metrics, chance)

@@ -16,6 +16,7 @@ from mvd_pipeline.config import load_recipe
 from mvd_pipeline.errors import UserError
 from mvd_pipeline.runs.checkpoint import latest_checkpoint, list_checkpoints, load_checkpoint
 from mvd_pipeline.stages.collect import CollectConfig, collect
+from mvd_pipeline.stages.pretrain import pretrain
 
 pytestmark = pytest.mark.slow  # end to end through the CLI, subprocesses and training
 
@@ -72,6 +73,17 @@ def test_short_run_writes_metrics_picture_checkpoint_and_resumes(pendulum, tmp_p
     assert resumed.returncode == 0, resumed.stderr
     assert latest_checkpoint(run).name == "step-000000014"
     assert [r["step"] for r in _rows(run, "train")] == [5, 10, 14]
+
+
+def test_an_encoder_warm_start_trains_the_encoder_first_then_the_whole_model(pendulum, tmp_path):
+    recipe = load_recipe("smoke", ["train.steps=6", "train.encoder_warmup=3", "train.log_every=1"])
+    result = pretrain(pendulum, recipe, tmp_path / "run", show_progress=False)
+    assert result.step == 6
+    rows = _rows(tmp_path / "run", "train")
+    warm, full = rows[:3], rows[3:]
+    assert all("warmup_nce" in r and "kl" not in r and "actor_loss" not in r for r in warm), warm
+    assert all("nce" in r and "kl" in r and "actor_loss" in r and "warmup_nce" not in r for r in full), full
+    assert load_checkpoint(tmp_path / "run").state["recipe"]["train"]["encoder_warmup"] == 3
 
 
 def test_resume_with_another_method_is_refused(pendulum, tmp_path, mvd):
@@ -189,7 +201,6 @@ def test_two_gloo_processes_keep_the_same_weights(pendulum, tmp_path):
 
 def test_non_finite_loss_stops_naming_the_term_and_keeps_the_checkpoint(pendulum, tmp_path, monkeypatch):
     from mvd_pipeline.models import Learner
-    from mvd_pipeline.stages.pretrain import pretrain
 
     real_update = Learner.update
     calls = {"n": 0}
@@ -230,6 +241,9 @@ def test_bad_input_is_one_line_and_writes_nothing(pendulum, tmp_path, mvd):
     _one_line(mvd("pretrain", "--dataset", str(pendulum), "--set", "train.seq_len=31", *base), "shorter")
     _one_line(mvd("pretrain", "--dataset", str(tmp_path / "nothing"), *base), "not")
     _one_line(mvd("pretrain", "--dataset", str(pendulum), "--set", "world_model.dter=3", *base), "world_model.dter")
+    warm = ["--set", "train.encoder_warmup=5"]
+    _one_line(mvd("pretrain", "--dataset", str(pendulum), "--steps", "5", *warm, *base), "counts within train.steps")
+    _one_line(mvd("pretrain", "--dataset", str(pendulum), "--method", "dreamerv2", *warm, *base), "reconstructs")
     assert not run.exists()
 
 
