@@ -45,7 +45,8 @@ class TrainConfig:
     train_behavior: bool = True  # also learn the actor-critic in imagination while pretraining
     # Contrastive methods, `mvd pretrain` only: the first this-many of `steps` train only the encoder, by an
     # InfoNCE between the views' embeddings (WorldModel.encoder_warmup_loss), so the RSSM starts from an
-    # encoder that already tells frames apart (issue 25). 0: off, as the paper.
+    # encoder that already tells frames apart (issue 25). 0: off, as the paper; on reacher it left the state's NCE
+    # at chance 300 updates longer and read no more of the arm at 1,000 (docs/results.md).
     encoder_warmup: int = 0
     log_every: int = 100
     eval_every: int = 5_000  # held-out metrics and the Fig. 8 picture

@@ -191,8 +191,8 @@ class WorldModel(nn.Module):
         with the within-sequence term at nce_sequence_scale. Trains the encoder and the NCE's embedding
         projection before the RSSM reads them: a fresh state's NCE gradient at the encoder is noise
         (issue 25). The features are always standardised over the batch: reacher frames differ in a few
-        pixels, and on them this loss sat at chance for 80 updates without it and reached 36% accuracy
-        with it (the other views alone as positives stayed at chance either way). Returns (loss, metrics)."""
+        pixels: on them this loss sat at chance for 80 updates without it and reached 36% accuracy with it,
+        and with only the other views as positives it stayed near chance either way. Returns (loss, metrics)."""
         c = self.config
         device = next(self.parameters()).device
         images = batch["images"].to(device, non_blocking=True)
