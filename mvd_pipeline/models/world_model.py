@@ -178,6 +178,29 @@ class WorldModel(nn.Module):
         shift = sequence_shift(b, t, self.experts, c.crop_pad, x.device) if c.crop_shift == "sequence" else None
         return random_shift(x, c.crop_pad, shift)
 
+    def encoder_batch(self, batch: dict, device) -> tuple[torch.Tensor, torch.Tensor | None, int, int]:
+        """A training batch's images as encoder input, with its checked view mask: (x, view_mask, B, T)."""
+        images = batch["images"].to(device, non_blocking=True)
+        b, t, v = images.shape[:3]
+        if v != self.num_views:
+            raise UserError(f"batch has {v} views but the model was built for {self.num_views}")
+        view_mask = batch.get("view_mask")
+        if view_mask is not None:
+            view_mask = view_mask.to(device, non_blocking=True).bool()
+            if not self.stacked:  # stacked views take black images for absent cameras
+                check_view_mask(view_mask)
+        return self.encoder_input(images, view_mask), view_mask, b, t
+
+    def online_embeddings(self, x: torch.Tensor, b: int, t: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """(embedding of x, embedding of the NCE's image side) from the encoder being trained: with crops
+        one batched pass for both; without, the positive is the image the posterior saw, encoded once."""
+        if self.contrastive and self.config.crop_pad > 0:
+            n = x.shape[0]  # b * t (stacked) or b * t * v (PoE)
+            embed_all = self.encoder(torch.cat([x, self.crops(x, b, t)]))
+            return embed_all[:n], embed_all[n:]
+        embed = self.encoder(x)
+        return embed, embed
+
     # ----- encoder warm start (train.encoder_warmup) -----
 
     def check_encoder_warmup(self) -> None:
@@ -194,14 +217,8 @@ class WorldModel(nn.Module):
         pixels: on them this loss sat at chance for 80 updates without it and reached 36% accuracy with it,
         and with only the other views as positives it stayed near chance either way. Returns (loss, metrics)."""
         c = self.config
-        device = next(self.parameters()).device
-        images = batch["images"].to(device, non_blocking=True)
-        b, t = images.shape[:2]
-        view_mask = batch.get("view_mask")
-        view_mask = None if view_mask is None else view_mask.to(device, non_blocking=True).bool()
-        x = self.encoder_input(images, view_mask)
-        embed = self.encoder(x).reshape(b, t, self.experts, -1)
-        crop_embed = self.encoder(self.crops(x, b, t)).reshape(b, t, self.experts, -1) if c.crop_pad > 0 else embed
+        x, view_mask, b, t = self.encoder_batch(batch, next(self.parameters()).device)
+        embed, crop_embed = (e.reshape(b, t, self.experts, -1) for e in self.online_embeddings(x, b, t))
         head, mask = self.contrastive_head, self.expert_mask(view_mask)
 
         def nce(within_sequence: bool):
@@ -232,30 +249,17 @@ class WorldModel(nn.Module):
         metrics a dict of 0-d tensors (no host syncs) and h, z the posterior states (B, T, ...)."""
         c = self.config
         device = next(self.parameters()).device
-        images = batch["images"].to(device, non_blocking=True)
-        b, t, v = images.shape[:3]
-        if v != self.num_views:
-            raise UserError(f"batch has {v} views but the model was built for {self.num_views}")
+        x, view_mask, b, t = self.encoder_batch(batch, device)
+        v = self.num_views
         action = batch["action"].to(device, non_blocking=True).float()
         reward = batch["reward"].to(device, non_blocking=True).float()
         is_first = batch["is_first"].to(device, non_blocking=True).bool()
-        view_mask = batch.get("view_mask")
-        if view_mask is not None:
-            view_mask = view_mask.to(device, non_blocking=True).bool()
-            if not self.stacked:  # stacked views take black images for absent cameras
-                check_view_mask(view_mask)
-        x = self.encoder_input(images, view_mask)
-        n = x.shape[0]  # b * t (stacked) or b * t * v (PoE)
         if self.target_encoder is not None:
             embed = self.encoder(x)
             with torch.no_grad():
                 crop_embed = self.target_encoder(self.crops(x, b, t) if c.crop_pad > 0 else x)
-        elif self.contrastive and c.crop_pad > 0:
-            embed_all = self.encoder(torch.cat([x, self.crops(x, b, t)]))  # one batched pass for both
-            embed, crop_embed = embed_all[:n], embed_all[n:]
         else:
-            embed = self.encoder(x)
-            crop_embed = embed  # no crop: the positive is the image the posterior saw, encoded once
+            embed, crop_embed = self.online_embeddings(x, b, t)
         embed = embed.reshape(b, t, self.experts, -1)
         mask = self.expert_mask(view_mask)
         fusion_mask = (
