@@ -65,7 +65,7 @@ class WorldModelConfig:
 
     # --- contrastive (Dreaming / Multi-View Dreaming) ---
     contrastive_dim: int = 256  # width of the state and embedding projections scored by a dot product
-    contrastive_scale: float = 1.0
+    contrastive_scale: float = 1.0  # weight of the whole InfoNCE, overshooting included (eq. 5: 1)
     crop_pad: int = 4  # random-shift crop: pad by this many pixels (replicate), crop back
     # "image": each image its own shift (DrQ, Dreaming). "sequence": one shift per sequence and view,
     # held over its steps. A 4-pixel shift moves a frame more than a reacher's arm moves in a step, so
