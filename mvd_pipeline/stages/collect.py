@@ -19,6 +19,7 @@ from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from functools import partial
 from pathlib import Path
+from queue import Empty
 from types import SimpleNamespace
 
 from mvd_pipeline import __version__
@@ -242,6 +243,8 @@ def _merge_shards(target: Path, repo_id: str, shards: list[Path], quiet: bool = 
     sources = ([target] if is_lerobot_dataset(target) else []) + [s for s in shards if is_lerobot_dataset(s)]
     if not sources or sources == [target]:
         return
+    if is_lerobot_dataset(target):
+        _index_episode_metadata_by_location(target)  # one merged by an earlier version of this code
     merged = sidecar(target, "new")
     with _lerobot_quiet(quiet):
         aggregate_datasets(
@@ -250,12 +253,37 @@ def _merge_shards(target: Path, repo_id: str, shards: list[Path], quiet: bool = 
             roots=sources,
             aggr_root=merged,
         )
+    _index_episode_metadata_by_location(merged)
     old = sidecar(target, "old")
     if target.exists():
         os.replace(target, old)  # recovery puts it back if we die before the next line
     os.replace(merged, target)
     if old.exists():
         shutil.rmtree(old)
+
+
+_EPISODE_META_INDEX = ("meta/episodes/chunk_index", "meta/episodes/file_index")
+
+
+def _index_episode_metadata_by_location(root: Path) -> None:
+    """Make each row of meta/episodes name the file it lies in. lerobot 0.6.1's aggregate_datasets writes
+    other indices there (the fault lerobot PR #2861 describes), and the next merge, which reads the episode
+    files by those indices, then fails on a file that does not exist. Each file is replaced atomically,
+    through a temp file outside the dataset (lerobot reads every parquet file under meta/episodes)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    for path in sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet")):
+        location = (int(path.parent.name.removeprefix("chunk-")), int(path.stem.removeprefix("file-")))
+        table = pq.read_table(path)
+        if all(set(table.column(name).to_pylist()) == {value} for name, value in zip(_EPISODE_META_INDEX, location)):
+            continue
+        for name, value in zip(_EPISODE_META_INDEX, location):
+            column = table.schema.get_field_index(name)
+            table = table.set_column(column, name, pa.array([value] * len(table), table.schema.field(name).type))
+        tmp = sidecar(root, "meta-index")
+        pq.write_table(table, tmp)
+        os.replace(tmp, path)
 
 
 def _collect_parallel(cfg: CollectConfig, path: Path, report, on_ready, quiet: bool) -> tuple[int, bool]:
@@ -299,7 +327,20 @@ def _collect_parallel(cfg: CollectConfig, path: Path, report, on_ready, quiet: b
         done, interrupted, error = 0, False, None
         try:
             while done < len(procs):
-                kind, *rest = queue.get()
+                ended = [p.exitcode for p in procs if p.exitcode is not None]  # before the wait: see below
+                try:
+                    kind, *rest = queue.get(timeout=1.0)
+                except Empty:
+                    # A worker's last message is in the queue before it ends, so one that ended before this
+                    # wait without saying "done" was killed (kill -9, out of memory): waiting on is forever.
+                    if len(ended) > done:
+                        code = next((c for c in ended if c), 0)
+                        error = (
+                            f"a collect worker ended without finishing (exit code {code}); run the command "
+                            "again: it keeps the episodes the workers finished, then plays --episodes more"
+                        )
+                        break
+                    continue
                 if kind == "episode":
                     report(_Finished(*rest))
                 elif kind == "done":

@@ -125,6 +125,20 @@ def test_two_workers_give_the_same_dataset_as_one(tmp_path):
     assert not (tmp_path / "test" / ".two.mvd-shards").exists()
 
 
+def test_workers_append_to_a_dataset_that_workers_merged(tmp_path):
+    # Each run with workers merges its shards into the dataset: the third run merges a dataset that is
+    # itself the result of two merges, which lerobot 0.6.1's aggregate_datasets indexes wrongly.
+    common = dict(task="pendulum_dual", episodes=2, episode_steps=STEPS, video=False, root=tmp_path)
+    one = collect(CollectConfig(repo_id="test/one", **{**common, "episodes": 6}), show_progress=False)
+    for run in range(3):
+        two = collect(CollectConfig(repo_id="test/two", workers=2, **common), show_progress=False)
+        assert two.total_episodes == 2 * (run + 1)
+    a, b = _load(one.path, "test/one"), _load(two.path, "test/two")
+    assert b.num_episodes == 6 and b.num_frames == a.num_frames
+    for i in range(0, a.num_frames, 5):  # the appended episodes continue the seeds, as one writer's do
+        np.testing.assert_allclose(a[i]["action"].numpy(), b[i]["action"].numpy())
+
+
 def test_lerobot_aggregate_accepts_collected_datasets(tmp_path):
     from lerobot.datasets.aggregate import aggregate_datasets
 
@@ -145,7 +159,7 @@ def test_lerobot_aggregate_accepts_collected_datasets(tmp_path):
     assert merged.num_episodes == 2 and merged.num_frames == 2 * STEPS
 
 
-def _start_collect(root: Path, episodes: int, steps: int) -> subprocess.Popen:
+def _start_collect(root: Path, episodes: int, steps: int, *extra: str) -> subprocess.Popen:
     return subprocess.Popen(
         [
             sys.executable,
@@ -163,6 +177,7 @@ def _start_collect(root: Path, episodes: int, steps: int) -> subprocess.Popen:
             "test/sig",
             "--no-video",
             "--quiet",
+            *extra,
         ],
         env={**os.environ, "HF_HUB_OFFLINE": "1"},
         stdin=subprocess.DEVNULL,
@@ -215,6 +230,33 @@ def test_kill_9_loses_at_most_the_episode_in_progress(tmp_path, mvd):
     assert dataset.num_episodes == finished + 2
     assert dataset.num_frames == 40 * (finished + 2)
     assert not spooled_files(spool_dir(path)) and not (tmp_path / "test" / ".sig.mvd-txn").exists()
+
+
+def _children(pid: int) -> list[int]:
+    return [int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads the process tree from /proc")
+def test_a_worker_killed_ends_the_run_with_one_line_and_the_rerun_keeps_its_episodes(tmp_path, mvd):
+    path = tmp_path / "test" / "sig"
+    proc = _start_collect(tmp_path, 200, 40, "--workers", "2")
+    shards = [tmp_path / "test" / ".sig.mvd-shards" / f"shard-{k}" / "data" for k in range(2)]
+    _wait_for_episodes(shards[0], proc, 1)
+    worker = next(c for c in _children(proc.pid) if b"spawn_main" in Path(f"/proc/{c}/cmdline").read_bytes())
+    os.kill(worker, signal.SIGKILL)
+    _, stderr = proc.communicate(timeout=60)  # without the liveness check the parent waited forever
+    lines = [line for line in stderr.strip().splitlines() if line.strip()]
+    assert proc.returncode == 2 and len(lines) == 1, stderr
+    assert "collect worker ended without finishing (exit code -9)" in lines[0]
+    kept = sum(_finished_episodes(shard) for shard in shards if shard.parent.exists())
+    assert kept >= 1
+    time.sleep(0.5)  # the writer children die with their worker (PDEATHSIG)
+    common = ["--episode-steps", "40", "--root", str(tmp_path), "--repo-id", "test/sig", "--no-video", "--quiet"]
+    rerun = mvd("collect", "pendulum_dual", "--episodes", "2", "--workers", "2", *common)
+    assert rerun.returncode == 0, rerun.stderr
+    dataset = _load(path, "test/sig")
+    assert dataset.num_episodes >= kept + 2 and dataset.num_frames == 40 * dataset.num_episodes
+    assert not (tmp_path / "test" / ".sig.mvd-shards").exists()
 
 
 def test_ctrl_c_saves_every_finished_episode_and_exits_130(tmp_path):
