@@ -246,8 +246,10 @@ def test_a_worker_killed_ends_the_run_with_one_line_and_the_rerun_keeps_its_epis
     os.kill(worker, signal.SIGKILL)
     _, stderr = proc.communicate(timeout=60)  # without the liveness check the parent waited forever
     lines = [line for line in stderr.strip().splitlines() if line.strip()]
-    assert proc.returncode == 2 and len(lines) == 1, stderr
-    assert "collect worker ended without finishing (exit code -9)" in lines[0]
+    # After it, Python's resource tracker reports (and removes) the semaphores the killed worker held.
+    ours = [line for line in lines if "resource_tracker" not in line and "warnings.warn" not in line]
+    assert proc.returncode == 2 and len(ours) == 1 and lines[0] == ours[0], stderr
+    assert ours[0].startswith("error: a collect worker ended without finishing (exit code -9)")
     kept = sum(_finished_episodes(shard) for shard in shards if shard.parent.exists())
     assert kept >= 1
     time.sleep(0.5)  # the writer children die with their worker (PDEATHSIG)
