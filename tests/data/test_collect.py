@@ -126,15 +126,16 @@ def test_two_workers_give_the_same_dataset_as_one(tmp_path):
 
 
 def test_workers_append_to_a_dataset_that_workers_merged(tmp_path):
-    # Each run with workers merges its shards into the dataset: the third run merges a dataset that is
-    # itself the result of two merges, which lerobot 0.6.1's aggregate_datasets indexes wrongly.
+    # Two one-writer runs leave two episode-metadata files; the first merge puts them in one file, and
+    # lerobot 0.6.1's aggregate_datasets keeps their old file indices there, so the second merge (which
+    # reads the episode files by those indices) failed on a file that does not exist.
     common = dict(task="pendulum_dual", episodes=2, episode_steps=STEPS, video=False, root=tmp_path)
-    one = collect(CollectConfig(repo_id="test/one", **{**common, "episodes": 6}), show_progress=False)
-    for run in range(3):
-        two = collect(CollectConfig(repo_id="test/two", workers=2, **common), show_progress=False)
+    one = collect(CollectConfig(repo_id="test/one", **{**common, "episodes": 8}), show_progress=False)
+    for run, workers in enumerate((1, 1, 2, 2)):
+        two = collect(CollectConfig(repo_id="test/two", workers=workers, **common), show_progress=False)
         assert two.total_episodes == 2 * (run + 1)
     a, b = _load(one.path, "test/one"), _load(two.path, "test/two")
-    assert b.num_episodes == 6 and b.num_frames == a.num_frames
+    assert b.num_episodes == 8 and b.num_frames == a.num_frames
     for i in range(0, a.num_frames, 5):  # the appended episodes continue the seeds, as one writer's do
         np.testing.assert_allclose(a[i]["action"].numpy(), b[i]["action"].numpy())
 
