@@ -4,6 +4,10 @@ Two evaluations from `mvd eval` play episode i on the same seed (`EVAL_SEED + i`
 the same start), so the per-episode difference removes the part of the spread that the seeds cause.
 The answer is the mean paired difference and its standard error (sample std / sqrt(n)); with several
 pairs (one per training seed) their differences are pooled, as the A/B tables in `bench/results/` are.
+That pooled error counts only the evaluation seeds. A run's return also moves with its training seed and
+its finetune's own luck (a finetune repeated from the same pretrain moved reacher_blind's 30-seed return
+by -82 to +119, bench/results/reacher-data-size-2026-12-25/), so with several pairs the differences of the
+pairs' means get their own standard error too: the one to read when runs, not episodes, are the samples.
 """
 
 from __future__ import annotations
@@ -48,10 +52,10 @@ class Paired:
         se = float(np.std(differences, ddof=1) / math.sqrt(n)) if n > 1 else None
         return cls(float(np.mean(differences)), se, n, int((differences > 0).sum()), int((differences < 0).sum()))
 
-    def line(self) -> str:
+    def line(self, unit: str = "episodes") -> str:
         se = "n/a" if self.standard_error is None else f"{self.standard_error:.1f}"
         return (
-            f"{self.difference:+.1f}, standard error {se} over {self.episodes} episodes "
+            f"{self.difference:+.1f}, standard error {se} over {self.episodes} {unit} "
             f"(A higher on {self.a_higher}, B on {self.b_higher})"
         )
 
@@ -60,6 +64,8 @@ class Paired:
 class Comparison:
     pairs: list[tuple[Evaluation, Evaluation, Paired]]
     pooled: Paired
+    # the pairs' mean differences as the samples (`episodes` counts pairs)
+    over_pairs: Paired
 
     def lines(self) -> list[str]:
         out = []
@@ -75,6 +81,7 @@ class Comparison:
             a_mean = np.mean([r for a, _, _ in self.pairs for r in a.result.returns])
             b_mean = np.mean([r for _, b, _ in self.pairs for r in b.result.returns])
             out.append(f"all {len(self.pairs)} pairs: A {a_mean:.1f}, B {b_mean:.1f}; A - B {self.pooled.line()}")
+            out.append(f"  over the pairs as samples: {self.over_pairs.line('pairs')}")
         return out
 
     def to_dict(self) -> dict:
@@ -88,6 +95,7 @@ class Comparison:
                 for a, b, p in self.pairs
             ],
             "pooled": asdict(self.pooled),
+            "over_pairs": asdict(self.over_pairs),
         }
 
 
@@ -137,4 +145,5 @@ def compare(a_paths: list[Path], b_paths: list[Path]) -> Comparison:
         d = np.asarray(a.result.returns) - np.asarray(b.result.returns)
         pairs.append((a, b, Paired.of(d)))
         differences.append(d)
-    return Comparison(pairs, Paired.of(np.concatenate(differences)))
+    means = np.array([paired.difference for _, _, paired in pairs])
+    return Comparison(pairs, Paired.of(np.concatenate(differences)), Paired.of(means))

@@ -45,7 +45,27 @@ def test_pairs_pool_their_episodes_not_their_means(tmp_path):
     assert [p.difference for _, _, p in comparison.pairs] == [2.0, 7.0]
     assert comparison.pooled.difference == pytest.approx(4.5)
     assert comparison.pooled.standard_error == pytest.approx(d.std(ddof=1) / math.sqrt(4))
-    assert "all 2 pairs: A 6.0, B 1.5; A - B +4.5" in comparison.lines()[-1]
+    assert "all 2 pairs: A 6.0, B 1.5; A - B +4.5" in comparison.lines()[-2]
+
+
+def test_pairs_as_samples_count_the_spread_between_runs(tmp_path):
+    """Each run's episodes agree, the runs do not: the episodes' error is small, the runs' is not."""
+    runs = [(tmp_path / f"a{k}.json", tmp_path / f"b{k}.json") for k in range(3)]
+    for (a, b), shift in zip(runs, (30.0, -10.0, 10.0)):
+        write_summary(a, [shift + 1.0, shift, shift - 1.0, shift])
+        write_summary(b, [0.0, 0.0, 0.0, 0.0])
+    comparison = compare([a for a, _ in runs], [b for _, b in runs])
+    means = np.array([30.0, -10.0, 10.0])
+    assert comparison.over_pairs.difference == pytest.approx(10.0) == comparison.pooled.difference
+    assert comparison.over_pairs.standard_error == pytest.approx(means.std(ddof=1) / math.sqrt(3))
+    assert comparison.over_pairs.standard_error > 2 * comparison.pooled.standard_error
+    over_pairs = comparison.over_pairs
+    assert (over_pairs.episodes, over_pairs.a_higher, over_pairs.b_higher) == (3, 2, 1)
+    assert comparison.lines()[-1] == (
+        "  over the pairs as samples: +10.0, standard error 11.5 over 3 pairs (A higher on 2, B on 1)"
+    )
+    one = compare([runs[0][0]], [runs[0][1]])
+    assert one.over_pairs.standard_error is None and len(one.lines()) == 3
 
 
 def test_one_episode_has_no_standard_error(tmp_path):
@@ -83,6 +103,7 @@ def test_cli_compares_and_writes_json_and_refuses_bad_files(tmp_path, mvd):
     assert result.returncode == 0, result.stderr
     assert "A - B on the same seeds: +6.7" in result.stdout
     assert json.loads(out.read_text())["pooled"]["a_higher"] == 2
+    assert json.loads(out.read_text())["over_pairs"]["episodes"] == 1
 
     (tmp_path / "bad.json").write_text("{not json")
     one_line_error(mvd("compare", str(a), "--against", str(tmp_path / "bad.json")), "bad.json", "not an `mvd eval`")
