@@ -55,11 +55,10 @@ def test_pairs_as_samples_count_the_spread_between_runs(tmp_path):
         write_summary(a, [shift + 1.0, shift, shift - 1.0, shift])
         write_summary(b, [0.0, 0.0, 0.0, 0.0])
     comparison = compare([a for a, _ in runs], [b for _, b in runs])
-    means = np.array([30.0, -10.0, 10.0])
-    assert comparison.over_pairs.difference == pytest.approx(10.0) == comparison.pooled.difference
-    assert comparison.over_pairs.standard_error == pytest.approx(means.std(ddof=1) / math.sqrt(3))
-    assert comparison.over_pairs.standard_error > 2 * comparison.pooled.standard_error
-    over_pairs = comparison.over_pairs
+    over_pairs, means = comparison.over_pairs, np.array([30.0, -10.0, 10.0])
+    assert over_pairs.difference == pytest.approx(10.0) == comparison.pooled.difference
+    assert over_pairs.standard_error == pytest.approx(means.std(ddof=1) / math.sqrt(3))
+    assert over_pairs.standard_error > 2 * comparison.pooled.standard_error
     assert (over_pairs.episodes, over_pairs.a_higher, over_pairs.b_higher) == (3, 2, 1)
     assert comparison.lines()[-1] == (
         "  over the pairs as samples: +10.0, standard error 11.5 over 3 pairs (A higher on 2, B on 1)"
@@ -102,8 +101,8 @@ def test_cli_compares_and_writes_json_and_refuses_bad_files(tmp_path, mvd):
     result = mvd("compare", str(a), "--against", str(b), "--json", str(out))
     assert result.returncode == 0, result.stderr
     assert "A - B on the same seeds: +6.7" in result.stdout
-    assert json.loads(out.read_text())["pooled"]["a_higher"] == 2
-    assert json.loads(out.read_text())["over_pairs"]["episodes"] == 1
+    written = json.loads(out.read_text())
+    assert written["pooled"]["a_higher"] == 2 and written["over_pairs"]["episodes"] == 1
 
     (tmp_path / "bad.json").write_text("{not json")
     one_line_error(mvd("compare", str(a), "--against", str(tmp_path / "bad.json")), "bad.json", "not an `mvd eval`")
