@@ -64,8 +64,11 @@ class Paired:
 class Comparison:
     pairs: list[tuple[Evaluation, Evaluation, Paired]]
     pooled: Paired
-    # the pairs' mean differences as the samples (`episodes` counts pairs)
-    over_pairs: Paired
+
+    @property
+    def over_pairs(self) -> Paired:
+        """The pairs' mean differences as the samples (its `episodes` counts pairs)."""
+        return Paired.of(np.array([paired.difference for _, _, paired in self.pairs]))
 
     def lines(self) -> list[str]:
         out = []
@@ -145,5 +148,4 @@ def compare(a_paths: list[Path], b_paths: list[Path]) -> Comparison:
         d = np.asarray(a.result.returns) - np.asarray(b.result.returns)
         pairs.append((a, b, Paired.of(d)))
         differences.append(d)
-    means = np.array([paired.difference for _, _, paired in pairs])
-    return Comparison(pairs, Paired.of(np.concatenate(differences)), Paired.of(means))
+    return Comparison(pairs, Paired.of(np.concatenate(differences)))
