@@ -327,12 +327,14 @@ def _collect_parallel(cfg: CollectConfig, path: Path, report, on_ready, quiet: b
         done, interrupted, error = 0, False, None
         try:
             while done < len(procs):
-                ended = [p.exitcode for p in procs if p.exitcode is not None]  # before the wait: see below
+                ended = [p.exitcode for p in procs if p.exitcode is not None]  # before the read: see below
                 try:
-                    kind, *rest = queue.get(timeout=1.0)
+                    # Once a worker has ended, read what is queued without waiting: the others' episodes
+                    # would keep a wait from ever timing out, and the check below from ever running.
+                    kind, *rest = queue.get_nowait() if len(ended) > done else queue.get(timeout=1.0)
                 except Empty:
                     # A worker's last message is in the queue before it ends, so one that ended before this
-                    # wait without saying "done" was killed (kill -9, out of memory): waiting on is forever.
+                    # read without saying "done" was killed (kill -9, out of memory): waiting on is forever.
                     if len(ended) > done:
                         code = next((c for c in ended if c), 0)
                         error = (

@@ -240,12 +240,21 @@ def _children(pid: int) -> list[int]:
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads the process tree from /proc")
 def test_a_worker_killed_ends_the_run_with_one_line_and_the_rerun_keeps_its_episodes(tmp_path, mvd):
     path = tmp_path / "test" / "sig"
-    proc = _start_collect(tmp_path, 200, 40, "--workers", "2")
+    # The other worker has 1,000 episodes left, minutes of work: the parent must notice the killed one while
+    # the survivor's episodes keep arriving, not once the queue goes quiet.
+    proc = _start_collect(tmp_path, 2000, 40, "--workers", "2")
     shards = [tmp_path / "test" / ".sig.mvd-shards" / f"shard-{k}" / "data" for k in range(2)]
     _wait_for_episodes(shards[0], proc, 1)
     worker = next(c for c in _children(proc.pid) if b"spawn_main" in Path(f"/proc/{c}/cmdline").read_bytes())
     os.kill(worker, signal.SIGKILL)
-    _, stderr = proc.communicate(timeout=60)  # without the liveness check the parent waited forever
+    try:
+        _, stderr = proc.communicate(timeout=60)
+    except subprocess.TimeoutExpired:
+        for child in _children(proc.pid):
+            os.kill(child, signal.SIGKILL)
+        proc.kill()
+        proc.communicate()
+        pytest.fail("the parent went on collecting after a worker was killed", pytrace=False)
     lines = [line for line in stderr.strip().splitlines() if line.strip()]
     # After it, Python's resource tracker reports (and removes) the semaphores the killed worker held.
     ours = [line for line in lines if "resource_tracker" not in line and "warnings.warn" not in line]
