@@ -31,16 +31,18 @@ $(STAMP): pyproject.toml scripts/find_python.sh scripts/install_system_deps.sh
 	$(PY) -m pip check
 	touch $(STAMP)
 
-test: $(STAMP)
-	$(PY) -m pytest -q --durations=15
-
 # Two pytest workers with one torch thread each: two one-thread processes do nearly twice the work of
 # one two-thread process on 2 cores (the brief's 87-97 ms an update each against 78 ms alone). Work
-# stealing keeps the six 10-15 s learning tests from ending on one worker: 135 s -> 101-132 s over three
-# runs, then 84-92 s over three with the learning tests at 200 updates instead of 300 (serial: 177 s at 300).
-# `make test`, which CI runs, stays serial.
+# stealing keeps the long tests from ending on one worker. test-fast: 177 s serial -> 84-92 s over three
+# runs. The whole suite, which CI runs: 819 s on a quiet machine (2 AMD EPYC cores), where CI's serial
+# run took about 1,700 s with its set-up and lint.
+PYTEST_2 := OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 $(PY) -m pytest -q -n 2 --dist worksteal --durations=15
+
+test: $(STAMP)
+	$(PYTEST_2)
+
 test-fast: $(STAMP)
-	OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 $(PY) -m pytest -q -m "not slow" -n 2 --dist worksteal --durations=15
+	$(PYTEST_2) -m "not slow"
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

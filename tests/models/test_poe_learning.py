@@ -33,7 +33,6 @@ def filtered(agent, batch, mask):
 
 def test_multiview_model_learns_a_shared_state():
     torch.manual_seed(0)
-    torch.set_num_threads(2)
     wm = WorldModelConfig(
         deter=64,
         hidden=64,
